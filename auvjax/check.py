@@ -1,0 +1,105 @@
+"""ProxSuite reference solutions for the QPs the JAX solver was given.
+
+The only module that imports proxsuite; NumPy float64 in, never called inside ``jit``.
+For a QP the JAX solver solved with hard rows (not relaxed) the reference is the hard
+QP; for one it relaxed, the same exact-penalty problem written with explicit slacks s:
+min 1/2 x'Hx + f'x + penalty 1's  s.t.  Cx - s <= u, Cx + s >= l, s >= 0, lb <= x <= ub.
+Box rows are passed as rows of C (ProxSuite's box mode breaks explicit warm starts).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import proxsuite
+
+BIG = 1e20  # ProxSuite's stand-in for an infinite bound
+
+
+class CheckResult(NamedTuple):
+    err_inf: float  # ||x_jax - x_ref||_inf
+    obj_gap: float  # objective(x_jax) - objective(x_ref)
+    max_violation: float  # largest violation of the hard constraints by x_jax
+    ref_status: str  # ProxSuite's status
+    ref_iters: int
+    x_ref: np.ndarray
+
+
+def _fin(a):
+    return np.clip(np.asarray(a, dtype=np.float64), -BIG, BIG)
+
+
+def objective(H, f, C, l, u, x, penalty=np.inf):
+    val = 0.5 * x @ H @ x + f @ x
+    if np.isfinite(penalty):
+        Cx = C @ x
+        val += penalty * np.sum(np.maximum(l - Cx, 0) + np.maximum(Cx - u, 0))
+    return float(val)
+
+
+def violation(C, l, u, lb, ub, x):
+    Cx = C @ x
+    parts = [np.maximum(l - Cx, 0), np.maximum(Cx - u, 0), np.maximum(lb - x, 0), np.maximum(x - ub, 0)]
+    return float(max(np.max(p, initial=0.0) for p in parts))
+
+
+def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_iter=10_000):
+    """Solve with ProxSuite dense; returns (x, status name, iterations)."""
+    H, f, C = (np.asarray(a, dtype=np.float64) for a in (H, f, C))
+    n, m = f.shape[0], C.shape[0]
+    if np.isfinite(penalty):
+        Hx = np.zeros((n + m, n + m))
+        Hx[:n, :n] = H
+        fx = np.concatenate([f, np.full(m, penalty)])
+        I = np.eye(m)
+        Z = np.zeros((m, n))
+        Cx = np.block([[C, -I], [C, I], [Z, I], [np.eye(n), np.zeros((n, m))]])
+        lo = np.concatenate([np.full(m, -BIG), _fin(l), np.zeros(m), _fin(lb)])
+        hi = np.concatenate([_fin(u), np.full(m, BIG), np.full(m, BIG), _fin(ub)])
+        x_init = None if x0 is None else np.concatenate([x0, np.maximum(
+            np.maximum(_fin(l) - C @ x0, C @ x0 - _fin(u)), 0.0)])
+        x, status, iters = _solve(Hx, fx, Cx, lo, hi, x_init, eps, max_iter)
+        return x[:n], status, iters
+    Cfull = np.vstack([C, np.eye(n)])
+    lo = np.concatenate([_fin(l), _fin(lb)])
+    hi = np.concatenate([_fin(u), _fin(ub)])
+    return _solve(H, f, Cfull, lo, hi, x0, eps, max_iter)
+
+
+def _solve(H, f, C, lo, hi, x0, eps, max_iter):
+    qp = proxsuite.proxqp.dense.QP(H.shape[0], 0, C.shape[0])
+    st = qp.settings
+    st.eps_abs, st.eps_rel, st.max_iter = eps, 0.0, max_iter
+    # The default infeasibility threshold declared feasible MPC QPs with a row 1e-6 from
+    # its bound infeasible; a feasible QP must never be reported infeasible here.
+    st.eps_primal_inf = st.eps_dual_inf = 1e-20
+    if x0 is not None:
+        st.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
+    qp.init(H, f, None, None, C, lo, hi)
+    if x0 is None:
+        qp.solve()
+    else:
+        qp.solve(np.asarray(x0, dtype=np.float64), None, None)
+    r = qp.results
+    return np.array(r.x), str(r.info.status).split(".")[-1], int(r.info.iter)
+
+
+def check(H, f, C, l, u, lb, ub, x_jax, relaxed=False, penalty=np.inf, eps=1e-12) -> CheckResult:
+    """Compare one JAX solution with ProxSuite's solution of exactly the same QP."""
+    H, f, C, l, u, lb, ub, x_jax = (np.asarray(a, dtype=np.float64) for a in (H, f, C, l, u, lb, ub, x_jax))
+    pen = penalty if relaxed else np.inf
+    x_ref, status, iters = reference(H, f, C, l, u, lb, ub, penalty=pen, x0=x_jax, eps=eps)
+    if status != "PROXQP_SOLVED":
+        # ProxSuite 0.8 sometimes reports PRIMAL_INFEASIBLE from a primal-only warm start
+        # of a feasible QP; a cold solve settles it.
+        x_ref, status, it2 = reference(H, f, C, l, u, lb, ub, penalty=pen, x0=None, eps=eps)
+        iters += it2
+    return CheckResult(
+        err_inf=float(np.max(np.abs(x_jax - x_ref))),
+        obj_gap=objective(H, f, C, l, u, x_jax, pen) - objective(H, f, C, l, u, x_ref, pen),
+        max_violation=violation(C, l, u, lb, ub, x_jax),
+        ref_status=status,
+        ref_iters=iters,
+        x_ref=x_ref,
+    )

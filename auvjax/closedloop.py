@@ -1,0 +1,157 @@
+"""The closed loop of Algorithm 1: one step function, ``lax.scan`` over steps, one ``jit``."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from auvjax import disturbances, inversion, metrics, mpc, plants, qp
+from auvjax.disturbances import DisturbanceParams
+from auvjax.params import FALCON, PAPER_MPC, MPCConfig, VehicleParams
+from auvjax.trajectories import RASTER, Trajectory
+
+PLANTS = ("kinematic", "dynamic")
+INVERSIONS = ("stage", "hold")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Everything that fixes shapes or code paths (static under ``jit``).
+
+    plant: "kinematic" (the commanded velocity is the velocity) or "dynamic" (eqs 9-13).
+    inversion (dynamic plant only): "stage" evaluates eq. (52)'s N(s, v) at the measured
+    state at every RK4 stage of the period (continuous dynamic inversion, the default);
+    "hold" evaluates it once at the sampling instant and holds tau over the period.
+    """
+
+    mpc: MPCConfig = PAPER_MPC
+    trajectory: Trajectory = RASTER
+    plant: str = "kinematic"
+    inversion: str = "stage"
+    substeps: int = 10
+    qp: qp.Settings = qp.Settings()
+    n_steps: int | None = None  # None: the trajectory's duration / T
+    dtype: str = "float64"
+
+    def __post_init__(self):
+        if self.plant not in PLANTS:
+            raise ValueError(f"plant must be one of {PLANTS}, got {self.plant!r}")
+        if self.inversion not in INVERSIONS:
+            raise ValueError(f"inversion must be one of {INVERSIONS}, got {self.inversion!r}")
+        if self.dtype not in ("float64", "float32"):
+            raise ValueError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
+        if self.substeps < 1:
+            raise ValueError(f"substeps must be a positive int, got {self.substeps!r}")
+        if self.n_steps is not None and self.n_steps < 1:
+            raise ValueError(f"n_steps must be a positive int or None, got {self.n_steps!r}")
+        if self.qp.iters < 1:
+            raise ValueError(f"qp.iters must be a positive int, got {self.qp.iters!r}")
+
+    @property
+    def steps(self) -> int:
+        return self.n_steps if self.n_steps is not None else self.trajectory.n_steps(self.mpc.T)
+
+
+class Carry(NamedTuple):
+    s: jax.Array  # measured pose at the sampling instant
+    v: jax.Array  # measured body velocity = v(k-1) of the incremental state (eq. 21)
+    warm: qp.Warm  # last QP solution, shifted before use
+
+
+class Trace(NamedTuple):
+    """Per-step records (leading axis: step k, time t = k T, before the input is applied)."""
+
+    t: jax.Array
+    s: jax.Array  # (6,) pose
+    v: jax.Array  # (6,) body velocity, the MPC's v(k-1)
+    pd: jax.Array  # (3,) desired position Y_d(kT)
+    cte: jax.Array  # cross-track error, m
+    u: jax.Array  # (6,) applied increment u(k) (eq. 50)
+    v_cmd: jax.Array  # (6,) v(k) = v(k-1) + u(k)
+    tau: jax.Array  # (6,) eq. (52) at the sampling instant, N and N m
+    d: jax.Array  # (3,) disturbance velocity over [kT, (k+1)T)
+    qp_x: jax.Array  # (6N,) full QP solution (for the ProxSuite check)
+    qp_prim_res: jax.Array
+    qp_dual_res: jax.Array
+    qp_violation: jax.Array
+    qp_converged: jax.Array
+    qp_polished: jax.Array
+    qp_relaxed: jax.Array
+    qp_status: jax.Array
+
+
+def _cast(tree, dtype):
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype), tree)
+
+
+def initial_carry(cfg: SimConfig) -> Carry:
+    dtype = jnp.dtype(cfg.dtype)
+    n, m = 6 * cfg.mpc.N, mpc.n_rows(cfg.mpc)
+    warm = qp.Warm(jnp.zeros(n, dtype), jnp.zeros(n, dtype), jnp.zeros(m, dtype))
+    return Carry(jnp.asarray(cfg.mpc.s0, dtype), jnp.asarray(cfg.mpc.v0, dtype), warm)
+
+
+def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
+         dist: DisturbanceParams, key, carry: Carry, k):
+    """One pass of Algorithm 1's loop body at sampling instant k."""
+    c = cfg.mpc
+    dtype = carry.s.dtype
+    t = k.astype(dtype) * c.T
+    s, v = carry.s, carry.v  # line 12: measure X(k) = [s(k); v(k-1)]
+    pd = cfg.trajectory(t)
+    qpk = mpc.build_qp(c, cfg.trajectory, s, v, k)  # lines 5-6: G, A, B, Abar, Bbar, L, l
+    warm = mpc.shift(c, carry.warm)
+    cold = cfg.qp._replace(iters=cfg.qp.iters_cold)
+    # line 7: QP (49); the first QP has no warm start and gets the larger static budget
+    # (k is the scan index, never batched, so this stays a real branch under vmap).
+    sol = jax.lax.cond(k == 0, lambda: qp.solve(qpk, cold, warm), lambda: qp.solve(qpk, cfg.qp, warm))
+    u = sol.x[:6]  # line 8, eq. (50)
+    v_cmd = v + u  # eq. (18)
+    vdot = u / c.T  # eq. (51)
+    tau = inversion.tau(nominal_p, s, v, vdot)  # line 9, eq. (52)
+    d = disturbances.velocity(dist, key, k, t)
+    if cfg.plant == "kinematic":  # line 10
+        s_next, v_next = plants.kinematic_step(s, v_cmd, d, c.T, cfg.substeps), v_cmd
+    else:
+        if cfg.inversion == "stage":
+            def tau_fn(s_, v_):
+                return inversion.tau(nominal_p, s_, v_, vdot)
+        else:
+            def tau_fn(s_, v_):
+                return tau
+        s_next, v_next = plants.dynamic_step(plant_p, s, v, tau_fn, d, c.T, cfg.substeps)
+    out = Trace(
+        t=t, s=s, v=v, pd=pd, cte=metrics.cross_track_error(s[:3], pd), u=u, v_cmd=v_cmd,
+        tau=tau, d=d, qp_x=sol.x, qp_prim_res=sol.prim_res, qp_dual_res=sol.dual_res,
+        qp_violation=sol.violation, qp_converged=sol.converged, qp_polished=sol.polished,
+        qp_relaxed=sol.relaxed, qp_status=sol.status,
+    )
+    return Carry(s_next, v_next, qp.Warm(sol.x, sol.y_box, sol.y_c)), out
+
+
+def _simulate(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
+              dist: DisturbanceParams, key) -> Trace:
+    dtype = jnp.dtype(cfg.dtype)
+    plant_p, nominal_p, dist = _cast(plant_p, dtype), _cast(nominal_p, dtype), _cast(dist, dtype)
+
+    def body(carry, k):
+        return step(cfg, plant_p, nominal_p, dist, key, carry, k)
+
+    _, trace = jax.lax.scan(body, initial_carry(cfg), jnp.arange(cfg.steps))
+    return trace
+
+
+simulate_unjitted = _simulate
+_simulate_jit = jax.jit(_simulate, static_argnames=("cfg",))
+
+
+def simulate(cfg: SimConfig = SimConfig(), plant_p: VehicleParams = FALCON,
+             nominal_p: VehicleParams = FALCON, dist: DisturbanceParams = DisturbanceParams(),
+             key=None) -> Trace:
+    """Run one closed loop. ``plant_p`` is the plant's model, ``nominal_p`` the controller's."""
+    if key is None:
+        key = jax.random.key(0)
+    return _simulate_jit(cfg, plant_p, nominal_p, dist, key)

@@ -1,0 +1,16 @@
+"""Dynamic inversion, eqs (51)-(60): the forces and moments that realise v_dot = u / T."""
+
+from __future__ import annotations
+
+from auvjax import model
+from auvjax.params import VehicleParams
+
+
+def tau(p: VehicleParams, s, v, vdot):
+    """eqs (52)-(58): tau = M vdot + N(s, v), with N(s, v) = C(v)v + D(v)v + g(s) (eq. 59).
+
+    The paper writes N(s(k-1), v(k-1)); we read (s(k-1), v(k-1)) as the latest measured
+    state and evaluate it where the plant needs tau (see ``plants.dynamic_step``).
+    ``p`` is the controller's (nominal) model, not the plant's.
+    """
+    return model.M_diag(p) * vdot + model.N(p, s, v)

@@ -1,0 +1,35 @@
+"""Cross-track error (Section 4.1: distance between actual and desired position) and its statistics."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+T_SKIP = 5.0  # s: Tables 2 and 3 report the error "after 5 seconds"
+
+
+def cross_track_error(p, pd):
+    """Euclidean distance (m) between actual and desired positions, last axis of size 3."""
+    return jnp.sqrt(jnp.sum((p - pd) ** 2, axis=-1))
+
+
+class CTEStats(NamedTuple):
+    max: jnp.ndarray
+    min: jnp.ndarray
+    mean: jnp.ndarray
+    rms: jnp.ndarray
+    final: jnp.ndarray
+
+
+def stats(cte, t, t_skip: float = T_SKIP) -> CTEStats:
+    """Statistics over the samples with t >= t_skip (one run; vmap for many)."""
+    keep = t >= t_skip
+    n = jnp.sum(keep)
+    return CTEStats(
+        max=jnp.max(jnp.where(keep, cte, -jnp.inf)),
+        min=jnp.min(jnp.where(keep, cte, jnp.inf)),
+        mean=jnp.sum(jnp.where(keep, cte, 0.0)) / n,
+        rms=jnp.sqrt(jnp.sum(jnp.where(keep, cte**2, 0.0)) / n),
+        final=cte[-1],
+    )

@@ -1,0 +1,118 @@
+"""MPC on the incremental kinematic model: eqs (19)-(49).
+
+State X = [s; v(k-1)] (12,), input u(k) = v(k) - v(k-1) (eq. 18), U stacked by stage
+(eq. 26), so U[6 j + c] is channel c of u(k + j | k).
+
+Structure used instead of matrix powers: A^i = [[I, i G T], [0, I]], so the block (i, j)
+of Bbar (eq. 29) is A^(i-j) B = [[(i - j + 1) G T], [I]] for i >= j: Bbar is a Kronecker
+sum of two constant lower-triangular Toeplitz matrices with the 12 x 6 blocks of G.
+H = 2 (Bbar' Qbar_x Bbar + Qbar_u) does not depend on the attitude (G1 orthogonal,
+Q_y isotropic): ``hessian`` computes it once, in body coordinates.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from auvjax import model, qp
+from auvjax.params import MPCConfig
+
+
+@functools.lru_cache(maxsize=None)
+def _toeplitz(N: int):
+    i, j = np.indices((N, N))
+    Lw = np.where(i >= j, i - j + 1, 0).astype(float)  # (i - j + 1) for A^(i-j) B positions
+    L1 = (i >= j).astype(float)  # cumulative sum for the velocity part
+    return Lw, L1
+
+
+@functools.lru_cache(maxsize=None)
+def constraint_rows(cfg: MPCConfig) -> tuple[int, ...]:
+    """Indices into X of the rows with a finite bound (z, angles, velocities for the paper)."""
+    return tuple(i for i in range(12) if np.isfinite(cfg.X_min[i]) or np.isfinite(cfg.X_max[i]))
+
+
+def prediction_matrices(cfg: MPCConfig, s):
+    """eqs (22), (23), (28), (29): Abar (12N, 12), Bbar (12N, 6N) with G frozen at s."""
+    N, T = cfg.N, cfg.T
+    Lw, L1 = (jnp.asarray(a, s.dtype) for a in _toeplitz(N))
+    GT = model.J(s) * T
+    Z6 = jnp.zeros((6, 6), dtype=s.dtype)
+    I6 = jnp.eye(6, dtype=s.dtype)
+    Bbar = jnp.kron(Lw, jnp.concatenate([GT, Z6])) + jnp.kron(L1, jnp.concatenate([Z6, I6]))
+    steps = jnp.arange(1, N + 1, dtype=s.dtype)[:, None, None]
+    eye = jnp.broadcast_to(I6, (N, 6, 6))
+    top = jnp.concatenate([eye, steps * GT], axis=2)  # A^i = [[I, i G T], [0, I]]
+    bot = jnp.concatenate([jnp.zeros_like(eye), eye], axis=2)
+    Abar = jnp.concatenate([top, bot], axis=1).reshape(12 * N, 12)
+    return Abar, Bbar
+
+
+@functools.lru_cache(maxsize=None)
+def _hessian_np(cfg: MPCConfig) -> np.ndarray:
+    Lw, _ = _toeplitz(cfg.N)
+    sel = np.zeros((3, 6))
+    sel[:, :3] = np.eye(3)
+    Bp = cfg.T * np.kron(Lw, sel)  # body-frame position rows of Bbar (G1 factored out)
+    return 2.0 * (cfg.qy * Bp.T @ Bp + cfg.qu * np.eye(6 * cfg.N))
+
+
+def hessian(cfg: MPCConfig, dtype=jnp.float64):
+    """H of eq. (49), constant over steps, attitudes and seeds."""
+    return jnp.asarray(_hessian_np(cfg), dtype=dtype)
+
+
+def reference_horizon(cfg: MPCConfig, trajectory, k, dtype):
+    """Y_d(k + i), i = 1..N (eq. 45), (N, 3)."""
+    t = (k + jnp.arange(1, cfg.N + 1, dtype=dtype)) * jnp.asarray(cfg.T, dtype)
+    return jax.vmap(trajectory)(t)
+
+
+def build_qp(cfg: MPCConfig, trajectory, s, v_prev, k) -> qp.QP:
+    """QP (49) at sampling instant k for X(k) = [s; v_prev]: cost (44), constraints (32)-(37).
+
+    Only rows of X with a finite bound become rows of C (x and y are unbounded), ordered
+    by prediction stage: C rows [stage i: z, phi_x, phi_y, phi_z, vx..wz].
+    """
+    dtype = s.dtype
+    N = cfg.N
+    Abar, Bbar = prediction_matrices(cfg, s)
+    X = jnp.concatenate([s, v_prev])
+    free = Abar @ X  # eq. (29) with U = 0, (12N,)
+    Yd = reference_horizon(cfg, trajectory, k, dtype)  # (N, 3)
+    # eq. (49): f = 2 Bbar' Qbar_x (Abar X - Xbar_d); Q_x (43) picks the positions.
+    pos = np.concatenate([np.arange(3) + 12 * i for i in range(N)])
+    f = 2.0 * cfg.qy * Bbar[pos].T @ (free[pos] - Yd.reshape(-1))
+    rows = constraint_rows(cfg)
+    sel = np.concatenate([np.asarray(rows) + 12 * i for i in range(N)])
+    Xmin = jnp.asarray(np.tile(np.asarray(cfg.X_min)[list(rows)], N), dtype)
+    Xmax = jnp.asarray(np.tile(np.asarray(cfg.X_max)[list(rows)], N), dtype)
+    umax = jnp.asarray(np.tile(cfg.u_max, N), dtype)
+    umin = jnp.asarray(np.tile(cfg.u_min, N), dtype)
+    return qp.QP(
+        H=hessian(cfg, dtype),
+        f=f,
+        C=Bbar[sel],  # eqs (34)-(35)
+        l=Xmin - free[sel],
+        u=Xmax - free[sel],
+        lb=umin,  # eqs (32)-(33)
+        ub=umax,
+    )
+
+
+def n_rows(cfg: MPCConfig) -> int:
+    return cfg.N * len(constraint_rows(cfg))
+
+
+def shift(cfg: MPCConfig, warm: qp.Warm) -> qp.Warm:
+    """Receding-horizon warm start: drop stage k, repeat the last stage."""
+    r = len(constraint_rows(cfg))
+
+    def sh(a, w):
+        return jnp.concatenate([a[w:], a[-w:]])
+
+    return qp.Warm(x=sh(warm.x, 6), y_box=sh(warm.y_box, 6), y_c=sh(warm.y_c, r))

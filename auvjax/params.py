@@ -1,0 +1,111 @@
+"""Falcon vehicle parameters (Table 1) and the paper's MPC settings (Section 4).
+
+``VehicleParams`` is an immutable pytree: every hydrodynamic coefficient is its own
+leaf, so a batch of perturbed vehicles is the same NamedTuple with a leading axis and
+``jax.grad`` returns one named derivative per coefficient.
+
+Frames (chosen once, used everywhere): the inertial frame is ENU (z up, as Section 2.1
+says and as s(0) = [0, 6, -52] and the trajectories (64)-(65) need), the body frame is
+x fore, y larboard (port), z up. Table 1's centre of buoyancy comes from Falcon's
+identification (Proctor 2014) in Fossen's FRD body frame (z down; z_B < 0 puts the
+centre of buoyancy *above* the centre of gravity) and eq. (13) is Fossen's NED formula.
+We keep Table 1's numbers here and convert them once, in ``model.g``, to the FLU body
+frame (x, -y, -z); see ``model.g`` for the derivation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+
+class VehicleParams(NamedTuple):
+    """Table 1 (Falcon). SI units; added-mass terms are negative as in the paper."""
+
+    m: float = 116.0  # kg
+    b: float = 116.2  # kg, buoyancy expressed as a mass (B = b g)
+    g: float = 9.8  # N/kg
+    Ix: float = 9.3  # kg m^2
+    Iy: float = 14.9
+    Iz: float = 13.1
+    xB: float = -0.00045  # m, centre of buoyancy, Falcon FRD body frame
+    yB: float = -0.00128
+    zB: float = -0.04298
+    # added mass, eq. (9): M_A = -diag(X_dvx, ...)
+    X_dvx: float = -167.6  # kg
+    Y_dvy: float = -477.2
+    Z_dvz: float = -235.7
+    K_dwx: float = -11.6  # kg m^2
+    M_dwy: float = -15.5
+    N_dwz: float = -15.9
+    # linear damping, D(v)
+    X_vx: float = 26.9  # kg/s
+    Y_vy: float = 35.8
+    Z_vz: float = 6.19
+    K_wx: float = 3.0  # kg m^2/(s rad)
+    M_wy: float = 4.9
+    N_wz: float = 3.5
+    # quadratic damping, D(v)
+    X_vxvx: float = 241.3  # kg/m
+    Y_vyvy: float = 503.8
+    Z_vzvz: float = 119.1
+    K_wxwx: float = 101.6  # kg m^2/rad^2
+    M_wywy: float = 59.9
+    N_wzwz: float = 76.9
+
+
+FALCON = VehicleParams()
+
+# Coefficient groups, used by the perturbation specs of later experiments.
+ADDED_MASS = ("X_dvx", "Y_dvy", "Z_dvz", "K_dwx", "M_dwy", "N_dwz")
+LINEAR_DAMPING = ("X_vx", "Y_vy", "Z_vz", "K_wx", "M_wy", "N_wz")
+QUADRATIC_DAMPING = ("X_vxvx", "Y_vyvy", "Z_vzvz", "K_wxwx", "M_wywy", "N_wzwz")
+RESTORING = ("m", "b", "xB", "yB", "zB")
+
+INF = math.inf
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig:
+    """Section 4 settings. Hashable, so it is a static argument of ``jit``.
+
+    The paper prints Q_y = diag(1, 1, 1, 1, 1, 1, 1) (seven ones) for a 3-D output; we read
+    it as Q_y = I_3 (the output is the position, eq. (24)-(25)).
+    """
+
+    T: float = 0.5  # s, sampling period
+    N: int = 10  # prediction horizon
+    qy: float = 1.0  # Q_y = qy I_3
+    qu: float = 0.1  # Q_u = qu I_6
+    u_max: tuple[float, ...] = (0.2, 0.2, 0.2, 0.05, 0.05, 0.05)  # eq. (30), per step
+    # eq. (31): X = [x, y, z, phi_x, phi_y, phi_z, vx, vy, vz, wx, wy, wz]
+    X_max: tuple[float, ...] = (
+        INF, INF, 0.0, math.pi, 2 * math.pi / 5, math.pi,
+        2.0, 2.0, 2.0, math.pi / 18, math.pi / 18, math.pi / 18,
+    )
+    X_min: tuple[float, ...] = (
+        -INF, -INF, -INF, -math.pi, -2 * math.pi / 5, -math.pi,
+        -2.0, -2.0, -2.0, -math.pi / 18, -math.pi / 18, -math.pi / 18,
+    )
+    s0: tuple[float, ...] = (0.0, 6.0, -52.0, 0.0, 0.0, 0.0)
+    v0: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @property
+    def u_min(self) -> tuple[float, ...]:
+        return tuple(-x for x in self.u_max)
+
+    def __post_init__(self):
+        if self.N < 1:
+            raise ValueError(f"MPCConfig.N must be a positive int, got {self.N!r}")
+        if not self.T > 0:
+            raise ValueError(f"MPCConfig.T must be positive, got {self.T!r}")
+        if len(self.u_max) != 6 or any(not x > 0 for x in self.u_max):
+            raise ValueError(f"MPCConfig.u_max must be 6 positive numbers, got {self.u_max!r}")
+        if len(self.X_max) != 12 or len(self.X_min) != 12:
+            raise ValueError("MPCConfig.X_min and X_max must have 12 entries")
+        if any(lo > hi for lo, hi in zip(self.X_min, self.X_max)):
+            raise ValueError(f"MPCConfig.X_min must not exceed X_max, got {self.X_min} > {self.X_max}")
+
+
+PAPER_MPC = MPCConfig()

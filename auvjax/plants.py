@@ -1,0 +1,50 @@
+"""Plants: what the controller's commands do to the vehicle over one sampling period T.
+
+Both add the inertial-frame disturbance velocity d (eqs 61-63) to the position rate, so
+the two plants see the same disturbance. Integration: RK4 with ``substeps`` sub-steps.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from auvjax import model
+
+
+def rk4(fun, x, dt, substeps: int):
+    """Classical RK4 for an autonomous ``fun(x) -> x_dot`` over ``substeps`` steps of dt / substeps."""
+    h = dt / substeps
+
+    def one(x, _):
+        k1 = fun(x)
+        k2 = fun(x + 0.5 * h * k1)
+        k3 = fun(x + 0.5 * h * k2)
+        k4 = fun(x + h * k3)
+        return x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), None
+
+    return jax.lax.scan(one, x, None, length=substeps)[0]
+
+
+def _drift(d):
+    return jnp.concatenate([d, jnp.zeros(3, dtype=d.dtype)])
+
+
+def kinematic_step(s, v_cmd, d, T, substeps: int):
+    """Kinematic plant: s_dot = G(s) v_cmd + [d; 0] (eq. 5), v_cmd held over the period."""
+    return rk4(lambda s: model.kinematics(s, v_cmd) + _drift(d), s, T, substeps)
+
+
+def dynamic_step(p, s, v, tau_fn, d, T, substeps: int):
+    """Dynamic plant, eqs (5) and (9): s_dot = G(s) v + [d; 0], M v_dot = tau - N(s, v).
+
+    ``p`` is the plant's (possibly perturbed) model; ``tau_fn(s, v)`` gives the applied
+    forces and moments at each integration stage (constant for a zero-order hold).
+    """
+
+    def f(x):
+        s, v = x[:6], x[6:]
+        return jnp.concatenate([model.kinematics(s, v) + _drift(d), model.acceleration(p, s, v, tau_fn(s, v))])
+
+    x = rk4(f, jnp.concatenate([s, v]), T, substeps)
+    return x[:6], x[6:]
