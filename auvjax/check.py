@@ -103,3 +103,28 @@ def check(H, f, C, l, u, lb, ub, x_jax, relaxed=False, penalty=np.inf, eps=1e-12
         ref_iters=iters,
         x_ref=x_ref,
     )
+
+
+def check_many(qps, x, relaxed, penalty=np.inf, eps=1e-12, threads: int = 2) -> dict:
+    """Check a batch of QPs (arrays with a leading axis, as exported from a JAX run).
+
+    ProxSuite releases the GIL, so a thread pool runs the solves in parallel. Returns arrays
+    ``err_inf``, ``obj_gap``, ``max_violation`` and the list ``ref_status``.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    arrays = [np.asarray(a, dtype=np.float64) for a in qps]
+    x = np.asarray(x, dtype=np.float64)
+    relaxed = np.asarray(relaxed, dtype=bool)
+
+    def one(i):
+        return check(*(a[i] for a in arrays), x[i], relaxed=bool(relaxed[i]), penalty=penalty, eps=eps)
+
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        out = list(pool.map(one, range(x.shape[0])))
+    return {
+        "err_inf": np.array([o.err_inf for o in out]),
+        "obj_gap": np.array([o.obj_gap for o in out]),
+        "max_violation": np.array([o.max_violation for o in out]),
+        "ref_status": [o.ref_status for o in out],
+    }

@@ -35,6 +35,7 @@ class SimConfig:
     qp: qp.Settings = qp.Settings()
     n_steps: int | None = None  # None: the trajectory's duration / T
     dtype: str = "float64"
+    cold_steps: int = 2  # first steps solved with qp.iters_cold (start-up transient, no useful warm start)
 
     def __post_init__(self):
         if self.plant not in PLANTS:
@@ -105,9 +106,10 @@ def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
     qpk = mpc.build_qp(c, cfg.trajectory, s, v, k)  # lines 5-6: G, A, B, Abar, Bbar, L, l
     warm = mpc.shift(c, carry.warm)
     cold = cfg.qp._replace(iters=cfg.qp.iters_cold)
-    # line 7: QP (49); the first QP has no warm start and gets the larger static budget
-    # (k is the scan index, never batched, so this stays a real branch under vmap).
-    sol = jax.lax.cond(k == 0, lambda: qp.solve(qpk, cold, warm), lambda: qp.solve(qpk, cfg.qp, warm))
+    # line 7: QP (49); the start-up QPs (no useful warm start, the input saturated) get the
+    # larger static budget (k is the scan index, never batched: a real branch under vmap).
+    sol = jax.lax.cond(k < cfg.cold_steps, lambda: qp.solve(qpk, cold, warm),
+                       lambda: qp.solve(qpk, cfg.qp, warm))
     u = sol.x[:6]  # line 8, eq. (50)
     v_cmd = v + u  # eq. (18)
     vdot = u / c.T  # eq. (51)
@@ -155,3 +157,19 @@ def simulate(cfg: SimConfig = SimConfig(), plant_p: VehicleParams = FALCON,
     if key is None:
         key = jax.random.key(0)
     return _simulate_jit(cfg, plant_p, nominal_p, dist, key)
+
+
+def _qp_data(cfg: SimConfig, s, v, k):
+    return jax.vmap(lambda s_, v_, k_: mpc.build_qp(cfg.mpc, cfg.trajectory, s_, v_, k_))(s, v, k)
+
+
+_qp_data_jit = jax.jit(_qp_data, static_argnames=("cfg",))
+
+
+def qp_data(cfg: SimConfig, trace: Trace) -> qp.QP:
+    """The QPs the solver was given in a run, rebuilt from the recorded states (leading axis: step).
+
+    ``build_qp`` is a pure function of (s, v(k-1), k), so this is exactly the solver's data.
+    """
+    k = jnp.arange(trace.t.shape[0])
+    return _qp_data_jit(cfg, trace.s, trace.v, k)

@@ -22,7 +22,7 @@ from auvjax import model, qp
 from auvjax.params import MPCConfig
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _toeplitz(N: int):
     i, j = np.indices((N, N))
     Lw = np.where(i >= j, i - j + 1, 0).astype(float)  # (i - j + 1) for A^(i-j) B positions
@@ -30,7 +30,7 @@ def _toeplitz(N: int):
     return Lw, L1
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def constraint_rows(cfg: MPCConfig) -> tuple[int, ...]:
     """Indices into X of the rows with a finite bound (z, angles, velocities for the paper)."""
     return tuple(i for i in range(12) if np.isfinite(cfg.X_min[i]) or np.isfinite(cfg.X_max[i]))
@@ -46,13 +46,13 @@ def prediction_matrices(cfg: MPCConfig, s):
     Bbar = jnp.kron(Lw, jnp.concatenate([GT, Z6])) + jnp.kron(L1, jnp.concatenate([Z6, I6]))
     steps = jnp.arange(1, N + 1, dtype=s.dtype)[:, None, None]
     eye = jnp.broadcast_to(I6, (N, 6, 6))
-    top = jnp.concatenate([eye, steps * GT], axis=2)  # A^i = [[I, i G T], [0, I]]
+    top = jnp.concatenate([eye, steps * GT[None]], axis=2)  # A^i = [[I, i G T], [0, I]]
     bot = jnp.concatenate([jnp.zeros_like(eye), eye], axis=2)
     Abar = jnp.concatenate([top, bot], axis=1).reshape(12 * N, 12)
     return Abar, Bbar
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _hessian_np(cfg: MPCConfig) -> np.ndarray:
     Lw, _ = _toeplitz(cfg.N)
     sel = np.zeros((3, 6))

@@ -45,8 +45,8 @@ class QP(NamedTuple):
 class Settings(NamedTuple):
     """Static solver settings (hashable; iteration counts fix shapes of the unrolled loop)."""
 
-    iters: int = 60  # ADMM iterations before the polish (warm-started QPs)
-    iters_cold: int = 400  # ADMM iterations for a cold start (the first QP of a run)
+    iters: int = 100  # ADMM iterations before the polish, warm-started QPs
+    iters_cold: int = 400  # ADMM iterations without a warm start (and the first QP of a run)
     rho: float = 0.1  # ADMM penalty on the scaled problem
     sigma: float = 1e-6
     alpha: float = 1.6  # over-relaxation
@@ -109,6 +109,7 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
     mu = settings.penalty
     soft = mu != float("inf")
     rho, sigma, alpha = settings.rho, settings.sigma, settings.alpha
+    iters = settings.iters if warm is not None else settings.iters_cold
     tiny = jnp.finfo(dtype).tiny
 
     # Jacobi scaling: x = d * xs, rows scaled by e, so diag(Hs) = 1 and rows have unit norm.
@@ -163,7 +164,7 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
         return xs, zb_new, zc_new, yb_new, yc_new, yb_new - yb, yc_new - yc
 
     init = (xs0, zb0, zc0, yb0, yc0, jnp.zeros(n, dtype), jnp.zeros(m, dtype))
-    xs, zb, zc, yb, yc, dyb, dyc = jax.lax.fori_loop(0, settings.iters, body, init)
+    xs, zb, zc, yb, yc, dyb, dyc = jax.lax.fori_loop(0, iters, body, init)
 
     # ADMM iterate in original units; the box is hard, so clip.
     x_a = jnp.clip(d * zb, lb, ub)
@@ -180,7 +181,8 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
         dual = jnp.max(jnp.abs(H @ x + f + y_b + C.T @ y_c))
         return prim, dual, jnp.max(viol_rows, initial=0.0)
 
-    scale_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(x_a)), jnp.max(jnp.abs(jnp.where(jnp.isfinite(u), u, 0.0)), initial=0.0))
+    u_fin = jnp.where(jnp.isfinite(u), u, 0.0)
+    scale_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(x_a)), jnp.max(jnp.abs(u_fin), initial=0.0))
     scale_d = 1.0 + jnp.max(jnp.abs(f))
     prim_a, dual_a, viol_a = residuals(x_a, yb_a, yc_a)
     ok_a = (prim_a <= tol * scale_p) & (dual_a <= tol * scale_d)
@@ -209,7 +211,9 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
 
     box_empty = jnp.any(lb > ub)
     if soft:
-        relaxed = jnp.any(sat) | (viol > jnp.sqrt(tol) * scale_p)
+        # some row is paid for, not met: the penalty's slope is active, or the returned point
+        # misses a row by far more than the solver's accuracy (ADMM still accumulating it)
+        relaxed = jnp.any(sat) | (viol > 1e-3 * scale_p)
         cert = jnp.array(False)
     else:
         relaxed = jnp.array(False)
@@ -224,7 +228,7 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
     status = jnp.where(infeasible, INFEASIBLE,
                        jnp.where(relaxed, RELAXED, jnp.where(converged, SOLVED, MAX_ITER)))
     return Result(
-        x=x, y_box=y_b, y_c=y_c, iters=jnp.asarray(settings.iters), prim_res=prim, dual_res=dual,
+        x=x, y_box=y_b, y_c=y_c, iters=jnp.asarray(iters), prim_res=prim, dual_res=dual,
         violation=viol, converged=converged, polished=ok_p, relaxed=relaxed,
         infeasible=infeasible, status=status,
     )

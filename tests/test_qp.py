@@ -1,0 +1,137 @@
+"""The JAX QP solver against ProxSuite (an independent interior/proximal solver)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from auvjax import check, qp
+
+N_VAR, N_ROW, N_QP = 20, 15, 40
+SETTINGS = qp.Settings()
+# Tolerance: ProxSuite is run to eps_abs = 1e-12; the polished JAX solution is exact up to
+# the LU solve (~1e-12 here). 1e-6 is the product's stated float64 bound.
+TOL64 = 1e-6
+
+
+def random_qp(rng, n=N_VAR, m=N_ROW):
+    """Strictly convex QP with box and two-sided rows, several active at the optimum."""
+    A = rng.normal(size=(n, n))
+    H = A @ A.T + 0.1 * np.eye(n)
+    f = 5.0 * rng.normal(size=n)
+    C = rng.normal(size=(m, n))
+    c0 = 0.3 * rng.normal(size=m)
+    l = c0 - rng.uniform(0.1, 1.0, size=m)
+    u = c0 + rng.uniform(0.1, 1.0, size=m)
+    l[:3] = -np.inf  # one-sided rows
+    lb, ub = -rng.uniform(0.1, 1.0, size=n), rng.uniform(0.1, 1.0, size=n)
+    return [H, f, C, l, u, lb, ub]
+
+
+def stack(qps):
+    return qp.QP(*(jnp.asarray(np.stack(a)) for a in zip(*qps)))
+
+
+_solve_batch = jax.jit(jax.vmap(lambda q: qp.solve(q, SETTINGS)))
+_solve = jax.jit(qp.solve, static_argnums=1)
+
+
+@pytest.fixture(scope="module")
+def batch():
+    rng = np.random.default_rng(1)
+    qps = [random_qp(rng) for _ in range(N_QP)]
+    return qps, _solve_batch(stack(qps))
+
+
+def test_random_qps_match_proxsuite(batch):
+    qps, res = batch
+    n_active_box = n_active_rows = 0
+    for i, d in enumerate(qps):
+        c = check.check(*d, np.asarray(res.x[i]))
+        assert c.ref_status == "PROXQP_SOLVED"
+        assert c.err_inf <= TOL64, (i, c.err_inf)
+        assert c.max_violation <= 1e-9
+        assert abs(c.obj_gap) <= 1e-8 * (1 + abs(check.objective(*d[:5], c.x_ref)))
+        n_active_box += int(np.sum(np.isclose(c.x_ref, d[5]) | np.isclose(c.x_ref, d[6])))
+        Cx = d[2] @ c.x_ref
+        n_active_rows += int(np.sum(np.isclose(Cx, d[3]) | np.isclose(Cx, d[4])))
+    # the family exercises both kinds of constraint
+    assert n_active_box > N_QP and n_active_rows > N_QP
+    assert bool(jnp.all(res.converged)) and bool(jnp.all(res.status == qp.SOLVED))
+
+
+def test_kkt_residuals_small(batch):
+    _, res = batch
+    assert float(jnp.max(res.prim_res)) <= 1e-9
+    assert float(jnp.max(res.dual_res)) <= 1e-7
+
+
+def test_vmap_equals_single_solves(batch):
+    qps, res = batch
+    for i in (0, 7):
+        r = _solve(qp.QP(*map(jnp.asarray, qps[i])), SETTINGS)
+        np.testing.assert_allclose(np.asarray(r.x), np.asarray(res.x[i]), rtol=0, atol=1e-12)
+
+
+def test_warm_start_at_solution_is_kept(batch):
+    qps, res = batch
+    q = qp.QP(*map(jnp.asarray, qps[3]))
+    warm = qp.Warm(res.x[3], res.y_box[3], res.y_c[3])
+    r = _solve(q, SETTINGS._replace(iters=5), warm)
+    assert bool(r.polished)
+    np.testing.assert_allclose(np.asarray(r.x), np.asarray(res.x[3]), atol=1e-10)
+
+
+def test_same_result_without_jit():
+    rng = np.random.default_rng(5)
+    d = random_qp(rng, n=6, m=4)
+    q = qp.QP(*map(jnp.asarray, d))
+    s = SETTINGS._replace(iters_cold=10, polish_rounds=2)
+    with jax.disable_jit():
+        r0 = qp.solve(q, s)
+    r1 = _solve(q, s)
+    np.testing.assert_allclose(np.asarray(r0.x), np.asarray(r1.x), atol=1e-12)
+
+
+def test_infeasible_rows_are_relaxed_not_nan():
+    """Rows that no point of the box meets: soft mode relaxes them (exact penalty) and
+    matches ProxSuite on the same penalty problem; hard mode reports infeasibility."""
+    n = 4
+    H, f = np.eye(n), np.zeros(n)
+    C = np.array([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    l, u = np.array([3.0, -0.5]), np.array([4.0, 0.5])  # x0 + x1 >= 3 impossible in [-1, 1]^2
+    lb, ub = -np.ones(n), np.ones(n)
+    q = qp.QP(*map(jnp.asarray, (H, f, C, l, u, lb, ub)))
+    r = _solve(q, SETTINGS)
+    assert bool(jnp.all(jnp.isfinite(r.x)))
+    assert bool(r.relaxed) and int(r.status) == qp.RELAXED
+    np.testing.assert_allclose(np.asarray(r.violation), 1.0, atol=1e-9)  # best is x0 = x1 = 1
+    c = check.check(H, f, C, l, u, lb, ub, np.asarray(r.x), relaxed=True, penalty=SETTINGS.penalty)
+    assert c.err_inf <= 1e-6
+    hard = _solve(q, SETTINGS._replace(penalty=float("inf")))
+    assert bool(jnp.all(jnp.isfinite(hard.x)))
+    assert bool(hard.infeasible) and int(hard.status) == qp.INFEASIBLE
+
+
+def test_empty_box_reported():
+    q = qp.QP(jnp.eye(2), jnp.zeros(2), jnp.zeros((1, 2)), jnp.array([-1.0]), jnp.array([1.0]),
+              jnp.array([1.0, 0.0]), jnp.array([0.0, 1.0]))
+    r = _solve(q, SETTINGS)
+    assert bool(r.infeasible) and bool(jnp.all(jnp.isfinite(r.x)))
+
+
+def test_gradient_through_solver_matches_finite_differences(batch):
+    """d sum(x*)/d f through the unrolled solver (the polish makes it exact on the active set)."""
+    qps, _ = batch
+    d = qps[0]
+    q = qp.QP(*map(jnp.asarray, d))
+
+    @jax.jit
+    def loss(f):
+        return jnp.sum(qp.solve(q._replace(f=f), SETTINGS).x)
+
+    g = jax.grad(loss)(q.f)
+    h = 1e-6
+    fd = np.array([(loss(q.f.at[i].add(h)) - loss(q.f.at[i].add(-h))) / (2 * h) for i in range(4)])
+    # central differences: O(h^2) truncation (zero here, piecewise linear), 1e-16/h roundoff
+    np.testing.assert_allclose(np.asarray(g[:4]), fd, atol=1e-6)
