@@ -146,7 +146,6 @@ def _simulate(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
     return trace
 
 
-simulate_unjitted = _simulate
 _simulate_jit = jax.jit(_simulate, static_argnames=("cfg",))
 
 

@@ -184,7 +184,7 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
     u_fin = jnp.where(jnp.isfinite(u), u, 0.0)
     scale_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(x_a)), jnp.max(jnp.abs(u_fin), initial=0.0))
     scale_d = 1.0 + jnp.max(jnp.abs(f))
-    prim_a, dual_a, viol_a = residuals(x_a, yb_a, yc_a)
+    prim_a, dual_a, _ = residuals(x_a, yb_a, yc_a)
     ok_a = (prim_a <= tol * scale_p) & (dual_a <= tol * scale_d)
 
     x_p, yb_p, yc_p, ok_p = x_a, yb_a, yc_a, jnp.array(False)
