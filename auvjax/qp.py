@@ -86,16 +86,6 @@ def _tol(settings: Settings, dtype):
     return 1e-8 if jnp.dtype(dtype) == jnp.float64 else 1e-6
 
 
-def objective(qp: QP, x, penalty=jnp.inf):
-    """1/2 x'Hx + f'x (+ penalty * row violation where penalty is finite)."""
-    val = 0.5 * x @ qp.H @ x + qp.f @ x
-    if penalty == jnp.inf:
-        return val
-    Cx = qp.C @ x
-    viol = jnp.maximum(qp.l - Cx, 0.0) + jnp.maximum(Cx - qp.u, 0.0)
-    return val + penalty * jnp.sum(viol)
-
-
 def _row_violation(Cx, l, u):
     return jnp.maximum(jnp.maximum(l - Cx, Cx - u), 0.0)
 

@@ -97,15 +97,20 @@ def test_stacked_prediction_equals_stepwise_propagation(seed):
     np.testing.assert_allclose(Abar @ X + Bbar @ U, Xs, rtol=0, atol=1e-12 * max(1.0, np.abs(Xs).max()))
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_cost_matches_explicit_construction(seed):
-    rng = np.random.default_rng(SEED + 30 + seed)
+def _explicit_case(seed):
+    """A random state and instant, the package's QP there, and the explicit Abar, Bbar."""
+    rng = np.random.default_rng(seed)
     s, v_prev = random_state(rng)
     k = int(rng.integers(0, TRAJ.n_steps(CFG.T)))
     prob = _build(CFG, TRAJ, jnp.asarray(s), jnp.asarray(v_prev), k)
     Abar, Bbar = explicit_prediction(CFG, s)
+    return rng, k, np.concatenate([s, v_prev]), prob, Abar, Bbar
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_cost_matches_explicit_construction(seed):
+    rng, k, X, prob, Abar, Bbar = _explicit_case(SEED + 30 + seed)
     _, Qbar_x, Qbar_u = explicit_weights(CFG)
-    X = np.concatenate([s, v_prev])
     H_ref = 2.0 * (Bbar.T @ Qbar_x @ Bbar + Qbar_u)  # eq. (49)
     f_ref = 2.0 * Bbar.T @ Qbar_x @ (Abar @ X - explicit_Xd(CFG, TRAJ, k))
     H = np.asarray(prob.H)
@@ -135,12 +140,7 @@ def test_constraint_rows_paper():
 
 @pytest.mark.parametrize("seed", range(3))
 def test_constraints_match_explicit_rows(seed):
-    rng = np.random.default_rng(SEED + 40 + seed)
-    s, v_prev = random_state(rng)
-    k = int(rng.integers(0, TRAJ.n_steps(CFG.T)))
-    prob = _build(CFG, TRAJ, jnp.asarray(s), jnp.asarray(v_prev), k)
-    Abar, Bbar = explicit_prediction(CFG, s)
-    X = np.concatenate([s, v_prev])
+    _, k, X, prob, Abar, Bbar = _explicit_case(SEED + 40 + seed)
     rows = mpc.constraint_rows(CFG)
     sel = np.array([12 * i + r for i in range(CFG.N) for r in rows])
     Xmax = np.tile(CFG.X_max, CFG.N)
