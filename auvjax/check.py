@@ -44,7 +44,7 @@ def violation(C, l, u, lb, ub, x):
     return float(max(np.max(p, initial=0.0) for p in parts))
 
 
-def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_iter=10_000):
+def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_iter=1000):
     """Solve with ProxSuite dense; returns (x, status name, iterations)."""
     H, f, C = (np.asarray(a, dtype=np.float64) for a in (H, f, C))
     n, m = f.shape[0], C.shape[0]
@@ -59,7 +59,8 @@ def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_ite
         hi = np.concatenate([_fin(u), np.full(m, BIG), np.full(m, BIG), _fin(ub)])
         x_init = None if x0 is None else np.concatenate([x0, np.maximum(
             np.maximum(_fin(l) - C @ x0, C @ x0 - _fin(u)), 0.0)])
-        x, status, iters = _solve(Hx, fx, Cx, lo, hi, x_init, eps, max_iter)
+        # the slack problem is badly scaled (penalty 1e5 against H ~ 1): a looser target
+        x, status, iters = _solve(Hx, fx, Cx, lo, hi, x_init, max(eps, 1e-9), max_iter)
         return x[:n], status, iters
     Cfull = np.vstack([C, np.eye(n)])
     lo = np.concatenate([_fin(l), _fin(lb)])

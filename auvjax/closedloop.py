@@ -172,3 +172,8 @@ def qp_data(cfg: SimConfig, trace: Trace) -> qp.QP:
     """
     k = jnp.arange(trace.t.shape[0])
     return _qp_data_jit(cfg, trace.s, trace.v, k)
+
+
+def qp_data_from_states(cfg: SimConfig, s, v) -> qp.QP:
+    """``qp_data`` from the recorded (steps, 6) poses and velocities of one run."""
+    return _qp_data_jit(cfg, jnp.asarray(s), jnp.asarray(v), jnp.arange(s.shape[0]))

@@ -84,3 +84,34 @@ def forces(runs: dict, title: str, path: str) -> None:
     fig.tight_layout()
     io.save_figure(fig, path)
     plt.close(fig)
+
+
+def mc_cte_band(t, quantiles, nominal_cte, label: str, path: str) -> None:
+    """Monte Carlo cross-track error over time: median and 5-95 % band, and the no-disturbance run."""
+    fig, ax = plt.subplots(figsize=(8, 3.8))
+    if quantiles is not None:
+        ax.fill_between(t, quantiles[:, 0], quantiles[:, 2], color="tab:blue", alpha=0.3, label=f"5-95 % ({label})")
+        ax.plot(t, quantiles[:, 1], color="tab:blue", lw=1, label="median")
+    ax.plot(t, nominal_cte, color="tab:red", lw=1, label="no disturbance, nominal plant")
+    ax.set_yscale("log")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("cross-track error (m)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+def mc_histograms(per_seed, path: str) -> None:
+    """Histograms of the per-seed mean and max cross-track error (after 5 s)."""
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for ax, col in zip(axes, ("cte_mean_m", "cte_max_m")):
+        x = per_seed[col].dropna().to_numpy()
+        ax.hist(x, bins=40, color="tab:blue", alpha=0.8)
+        ax.set_xlabel(col.replace("_m", " (m)").replace("_", " "))
+        ax.set_ylabel("seeds")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)

@@ -1,0 +1,205 @@
+"""Monte Carlo engine: the closed loop over disturbance seeds x plant-parameter perturbations.
+
+Seed i's randomness comes only from ``fold_in(base_key, i)`` (split into a disturbance and
+a parameter subkey), so its results do not depend on the batch size, the chunk it runs
+in, or ``seed_start``. One compiled function per batch shape runs all seeds of a batch
+(``vmap`` in chunks of ``MCConfig.vector_width``); the last batch is padded. Per-step series are reduced inside the
+compiled function to per-seed statistics and a per-step histogram of the cross-track
+error, so host memory grows with the batch, not with the number of seeds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from auvjax import closedloop, metrics, params
+from auvjax.disturbances import DisturbanceParams
+from auvjax.params import FALCON, VehicleParams
+
+# --param-error groups; any single coefficient name is accepted as well.
+GROUPS = {
+    "added_mass": params.ADDED_MASS,
+    "linear_damping": params.LINEAR_DAMPING,
+    "quadratic_damping": params.QUADRATIC_DAMPING,
+    "damping": params.LINEAR_DAMPING + params.QUADRATIC_DAMPING,
+    "mass": ("m",),
+    "buoyancy": ("b",),
+    "cob": ("xB", "yB", "zB"),
+    "restoring": params.RESTORING,
+    "all": params.ADDED_MASS + params.LINEAR_DAMPING + params.QUADRATIC_DAMPING + params.RESTORING,
+}
+PERTURBABLE = GROUPS["all"]
+
+# Per-step histogram of the cross-track error: log-spaced bin edges (m).
+HIST_EDGES = np.concatenate([[0.0], np.logspace(-6, 3, 181)])
+# A seed "diverged" when its state is non-finite or leaves this envelope.
+ENVELOPE_CTE_M = 1e3
+ENVELOPE_PITCH = 0.5 * np.pi - 1e-3
+
+
+def parse_param_error(spec: str) -> tuple[tuple[str, float], ...]:
+    """'added_mass=0.2,damping=0.3' -> ((coefficient, relative error), ...); 'none' -> ()."""
+    spec = spec.strip()
+    if spec in ("none", ""):
+        return ()
+    out: dict[str, float] = {}
+    for item in spec.split(","):
+        name, sep, val = item.partition("=")
+        name = name.strip()
+        if not sep:
+            raise ValueError(f"--param-error items must be NAME=FRACTION, got {item!r}")
+        try:
+            frac = float(val)
+        except ValueError:
+            raise ValueError(f"--param-error {name}: fraction must be a number, got {val!r}") from None
+        if not (0.0 <= frac < 1.0):
+            raise ValueError(f"--param-error {name}: fraction must be in [0, 1), got {frac}")
+        if name in GROUPS:
+            names = GROUPS[name]
+        elif name in PERTURBABLE:
+            names = (name,)
+        else:
+            raise ValueError(
+                f"--param-error: unknown coefficient or group {name!r}; groups: {sorted(GROUPS)}, "
+                f"coefficients: {list(PERTURBABLE)}")
+        for n in names:
+            out[n] = frac
+    return tuple((n, out[n]) for n in PERTURBABLE if n in out)
+
+
+@dataclasses.dataclass(frozen=True)
+class MCConfig:
+    """Static Monte Carlo settings.
+
+    vector_width: seeds computed together by ``vmap`` inside a batch. 1 (the default) runs
+    each seed through the same single-seed program, so a seed's results are bit-identical
+    whatever the batch size, chunk or ``seed_start``; on the 2-core CPU it also measured
+    fastest (0.7 s per 440-step seed against 0.9 s at width 64). Wider vectors are for
+    accelerators; their per-seed results then agree to rounding (~1e-12), not bit for bit.
+    """
+
+    sim: closedloop.SimConfig = closedloop.SimConfig()
+    param_error: tuple[tuple[str, float], ...] = ()  # from parse_param_error
+    vector_width: int = 1
+
+    def __post_init__(self):
+        if self.vector_width < 1:
+            raise ValueError(f"vector_width must be a positive int, got {self.vector_width!r}")
+
+
+class SeedKeys(NamedTuple):
+    disturbance: jax.Array
+    params: jax.Array
+
+
+def seed_keys(base_key, seed) -> SeedKeys:
+    k = jax.random.fold_in(base_key, seed)
+    return SeedKeys(jax.random.fold_in(k, 0), jax.random.fold_in(k, 1))
+
+
+def draw_scales(key, param_error) -> jax.Array:
+    """Independent uniform scale factors 1 + U(-e, e), one per perturbed coefficient."""
+    if not param_error:
+        return jnp.zeros((0,))
+    e = jnp.asarray([frac for _, frac in param_error])
+    return 1.0 + e * jax.random.uniform(key, (len(param_error),), minval=-1.0, maxval=1.0)
+
+
+def perturb(p: VehicleParams, param_error, scales) -> VehicleParams:
+    return p._replace(**{name: getattr(p, name) * scales[i] for i, (name, _) in enumerate(param_error)})
+
+
+class SeedResult(NamedTuple):
+    scales: jax.Array  # (P,) drawn scale factors
+    cte_mean: jax.Array
+    cte_max: jax.Array
+    cte_min: jax.Array
+    cte_rms: jax.Array
+    cte_final: jax.Array
+    qp_residual_max: jax.Array
+    relaxed_steps: jax.Array
+    not_converged_steps: jax.Array
+    diverged: jax.Array
+    cte_bins: jax.Array  # (steps,) histogram bin of the cross-track error at each step
+    # what the ProxSuite check needs to rebuild every QP of the run
+    s: jax.Array
+    v: jax.Array
+    qp_x: jax.Array
+    qp_relaxed: jax.Array
+
+
+def run_seed(cfg: MCConfig, dist: DisturbanceParams, base_key, seed) -> SeedResult:
+    """One seed: draw the plant's parameters, run the closed loop, reduce its series."""
+    scales = draw_scales(seed_keys(base_key, seed).params, cfg.param_error)
+    tr = _trace_seed(cfg, dist, base_key, seed)
+    st = metrics.stats(tr.cte, tr.t)
+    finite = jnp.all(jnp.isfinite(tr.s)) & jnp.all(jnp.isfinite(tr.cte))
+    inside = (jnp.max(jnp.where(jnp.isfinite(tr.cte), tr.cte, 0.0)) < ENVELOPE_CTE_M) & (
+        jnp.max(jnp.abs(jnp.where(jnp.isfinite(tr.s[:, 4]), tr.s[:, 4], 0.0))) < ENVELOPE_PITCH)
+    bins = jnp.searchsorted(jnp.asarray(HIST_EDGES[1:-1], tr.cte.dtype), tr.cte)
+    return SeedResult(
+        scales=scales, cte_mean=st.mean, cte_max=st.max, cte_min=st.min, cte_rms=st.rms,
+        cte_final=st.final, qp_residual_max=jnp.max(jnp.maximum(tr.qp_prim_res, tr.qp_dual_res)),
+        relaxed_steps=jnp.sum(tr.qp_relaxed), not_converged_steps=jnp.sum(~tr.qp_converged),
+        diverged=~(finite & inside), cte_bins=bins, s=tr.s, v=tr.v, qp_x=tr.qp_x, qp_relaxed=tr.qp_relaxed,
+    )
+
+
+def _run_batch(cfg: MCConfig, dist, base_key, seeds):
+    """All seeds of a batch in one compiled call: ``vmap`` over chunks of ``cfg.vector_width``
+    seeds, ``lax.map`` over the chunks (the batch size must be a multiple of the width)."""
+    width = cfg.vector_width if cfg.vector_width > 1 else None
+    return jax.lax.map(lambda i: run_seed(cfg, dist, base_key, i), seeds, batch_size=width)
+
+
+run_batch = jax.jit(_run_batch, static_argnames=("cfg",))
+
+
+def batches(seed_start: int, n_seeds: int, batch_size: int):
+    """(seed array padded to batch_size, number of real seeds) for each batch; one shape, one compile."""
+    for lo in range(seed_start, seed_start + n_seeds, batch_size):
+        n = min(batch_size, seed_start + n_seeds - lo)
+        seeds = np.arange(lo, lo + batch_size)
+        seeds[n:] = lo  # padding repeats a real seed; its rows are dropped
+        yield seeds, n
+
+
+def _trace_seed(cfg: MCConfig, dist, base_key, seed) -> closedloop.Trace:
+    keys = seed_keys(base_key, seed)
+    scales = draw_scales(keys.params, cfg.param_error)
+    plant = perturb(jax.tree.map(jnp.asarray, FALCON), cfg.param_error, scales)
+    return closedloop._simulate(cfg.sim, plant, FALCON, dist, keys.disturbance)
+
+
+_traces_jit = jax.jit(lambda cfg, dist, key, seeds: jax.vmap(lambda i: _trace_seed(cfg, dist, key, i))(seeds),
+                      static_argnums=0)
+
+
+def traces(cfg: MCConfig, dist, base_key, seeds) -> closedloop.Trace:
+    """Full time series of the given seeds (same draws as ``run_seed``), for figures and --save-traces."""
+    return _traces_jit(cfg, dist, base_key, jnp.asarray(seeds))
+
+
+def ci95_mean(x: np.ndarray) -> tuple[float, float]:
+    """Normal-approximation 95 % interval of the mean: mean -+ 1.959964 std / sqrt(n)."""
+    n = x.size
+    if n < 2:
+        return (float("nan"), float("nan"))
+    half = 1.959964 * x.std(ddof=1) / np.sqrt(n)
+    return (float(x.mean() - half), float(x.mean() + half))
+
+
+def hist_quantiles(counts: np.ndarray, qs) -> np.ndarray:
+    """Per-step quantiles (upper bin edges) from per-step histograms counts (steps, bins)."""
+    cum = np.cumsum(counts, axis=1)
+    tot = cum[:, -1:]
+    out = []
+    for q in qs:
+        idx = np.argmax(cum >= np.maximum(q * tot, 1e-12), axis=1)
+        out.append(HIST_EDGES[np.minimum(idx + 1, HIST_EDGES.size - 1)])
+    return np.stack(out, axis=1)

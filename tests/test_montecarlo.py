@@ -1,0 +1,135 @@
+"""Monte Carlo engine and CLI: determinism across batching, agreement with the core loop, checks, outputs."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from auvjax import check, closedloop, disturbances, montecarlo
+from auvjax.params import FALCON
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SIM = closedloop.SimConfig(plant="dynamic", n_steps=12)
+CFG = montecarlo.MCConfig(sim=SIM, param_error=montecarlo.parse_param_error("added_mass=0.2,damping=0.2"))
+DIST = disturbances.parse("random")
+KEY = jax.random.key(0)
+FIELDS = ("scales", "cte_mean", "cte_max", "cte_final", "qp_residual_max", "s", "qp_x")
+
+
+def run(seed_start, n, batch_size):
+    out = {f: [] for f in FIELDS}
+    for seeds, m in montecarlo.batches(seed_start, n, batch_size):
+        res = montecarlo.run_batch(CFG, DIST, KEY, jnp.asarray(seeds))
+        for f in FIELDS:
+            out[f].append(np.asarray(getattr(res, f))[:m])
+    return {f: np.concatenate(v) for f, v in out.items()}
+
+
+@pytest.fixture(scope="module")
+def ref8():
+    return run(0, 8, 8)
+
+
+@pytest.mark.parametrize("batch_size", [1, 3])
+def test_per_seed_results_do_not_depend_on_batch_size(ref8, batch_size):
+    got = run(0, 8, batch_size)
+    for f in FIELDS:
+        np.testing.assert_array_equal(got[f], ref8[f], err_msg=f)
+
+
+def test_seed_start_chunks_give_the_same_rows(ref8):
+    a, b = run(0, 5, 3), run(5, 3, 3)
+    for f in FIELDS:
+        np.testing.assert_array_equal(np.concatenate([a[f], b[f]]), ref8[f], err_msg=f)
+
+
+def test_batched_engine_equals_core_loop_seed_by_seed(ref8):
+    for seed in (0, 5):
+        keys = montecarlo.seed_keys(KEY, seed)
+        scales = montecarlo.draw_scales(keys.params, CFG.param_error)
+        plant = montecarlo.perturb(FALCON, CFG.param_error, scales)
+        tr = closedloop.simulate(SIM, plant, FALCON, DIST, keys.disturbance)
+        np.testing.assert_allclose(np.asarray(tr.s), ref8["s"][seed], rtol=0, atol=1e-9)
+        st = closedloop.metrics.stats(tr.cte, tr.t)
+        np.testing.assert_allclose(float(st.mean), ref8["cte_mean"][seed], rtol=1e-9)
+
+
+def test_draws_are_uniform_within_the_spec(ref8):
+    sc = ref8["scales"]
+    assert sc.shape == (8, 18)  # 6 added masses, 6 linear and 6 quadratic damping coefficients
+    assert np.all(np.abs(sc - 1.0) <= 0.2) and np.std(sc) > 0.05
+
+
+def test_param_error_spec_parsing():
+    spec = montecarlo.parse_param_error("added_mass=0.2,Z_vz=0.5")
+    assert dict(spec)["X_dvx"] == 0.2 and dict(spec)["Z_vz"] == 0.5 and len(spec) == 7
+    assert montecarlo.parse_param_error("none") == ()
+    with pytest.raises(ValueError, match="unknown coefficient"):
+        montecarlo.parse_param_error("fins=0.1")
+    with pytest.raises(ValueError, match=r"in \[0, 1\)"):
+        montecarlo.parse_param_error("damping=1.5")
+
+
+def test_check_finds_a_planted_error():
+    tr = closedloop.simulate(dataclasses.replace(SIM, plant="kinematic"))
+    q = closedloop.qp_data(SIM, tr)
+    x = np.array(tr.qp_x)
+    x[4, 7] += 1e-3  # plant an error in one QP's solution
+    res = check.check_many(q, x, tr.qp_relaxed)
+    bad = np.where(res["err_inf"] > 1e-6)[0]
+    assert list(bad) == [4]
+    np.testing.assert_allclose(res["err_inf"][4], 1e-3, rtol=1e-3)
+
+
+def test_ci95_is_the_normal_interval():
+    x = np.random.default_rng(0).normal(size=50)
+    lo, hi = montecarlo.ci95_mean(x)
+    half = 1.959964 * np.std(x, ddof=1) / np.sqrt(50)
+    np.testing.assert_allclose([lo, hi], [x.mean() - half, x.mean() + half])
+
+
+def test_cli_end_to_end(tmp_path):
+    out = tmp_path / "mc"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "monte_carlo.py"), "--seeds", "4",
+                        "--batch-size", "3", "--steps", "12", "--check", "2", "--plant", "kinematic",
+                        "--param-error", "none", "--quiet", "--out", str(out)],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    per_seed = pd.read_csv(out / "per_seed.csv")
+    for col in ("seed", "cte_mean_m", "cte_max_m", "cte_min_m", "cte_rms_m", "cte_final_m", "qp_residual_max",
+                "qp_check_max_err", "state_limit_relaxed_steps", "diverged"):
+        assert col in per_seed.columns
+    assert list(per_seed.seed) == [0, 1, 2, 3]
+    assert per_seed.qp_check_max_err.notna().tolist() == [True, True, False, False]
+    assert per_seed.qp_check_max_err.max() <= 1e-6
+    summary = pd.read_csv(out / "summary.csv")
+    assert list(summary.columns) == ["metric", "n", "mean", "std", "min", "p05", "p50", "p95", "max",
+                                     "ci95_low", "ci95_high"]
+    row = summary.set_index("metric").loc["cte_mean_m"]
+    x = per_seed.cte_mean_m.to_numpy()
+    np.testing.assert_allclose([row["mean"], row["std"], row["p50"], row["max"]],
+                               [x.mean(), x.std(ddof=1), np.median(x), x.max()])
+    for name in ("config.json", "cte_time.png", "cte_hist.png", "paths_3d.png"):
+        assert (out / name).exists(), name
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--seeds", "0"], "--seeds"),
+    (["--trajectory", "zigzag"], "--trajectory"),
+    (["--param-error", "fins=0.1"], "--param-error"),
+    (["--check", "some"], "--check"),
+])
+def test_cli_bad_input_one_line_exit_2(tmp_path, args, needle):
+    out = tmp_path / "never"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "monte_carlo.py"), *args,
+                        "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert needle in r.stderr.strip().splitlines()[-1]
+    assert "Traceback" not in r.stderr
+    assert not out.exists()
