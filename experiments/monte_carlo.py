@@ -52,6 +52,9 @@ def build_parser():
     p.add_argument("--check", default="all",
                    help="ProxSuite check: 'all' QPs, K = all QPs of the first K seeds, or 'none'")
     p.add_argument("--batch-size", type=int, default=64, help="seeds per compiled vmapped batch")
+    p.add_argument("--vector-width", type=int, default=1,
+                   help="seeds vmapped together inside a batch (must divide --batch-size); 1 keeps every seed "
+                        "bit-identical across batchings and was fastest on the 2-core CPU")
     p.add_argument("--save-traces", type=int, default=0, help="keep full time series of the first K seeds (traces.npz)")
     p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole trajectory)")
     p.add_argument("--out", default=None,
@@ -73,6 +76,8 @@ def validate(p, a):
         p.error(f"--batch-size must be between 1 and 65536, got {a.batch_size}")
     if a.qp_iters < 1 or a.qp_iters > 100_000:
         p.error(f"--qp-iters must be between 1 and 100000, got {a.qp_iters}")
+    if a.vector_width < 1 or a.batch_size % a.vector_width:
+        p.error(f"--vector-width must be a positive divisor of --batch-size ({a.batch_size}), got {a.vector_width}")
     if a.save_traces < 0:
         p.error(f"--save-traces must be >= 0, got {a.save_traces}")
     if a.steps is not None and a.steps < 11:
@@ -136,7 +141,7 @@ def main(argv=None):
 
     sim = closedloop.SimConfig(trajectory=traj, plant=args.plant, dtype=args.dtype, n_steps=args.steps,
                                qp=qp.Settings(iters=args.qp_iters))
-    cfg = montecarlo.MCConfig(sim=sim, param_error=perr)
+    cfg = montecarlo.MCConfig(sim=sim, param_error=perr, vector_width=args.vector_width)
     base_key = jax.random.key(args.base_seed)
     n_check = args.seeds if args.check == "all" else 0 if args.check == "none" else min(int(args.check), args.seeds)
     tol = CHECK_TOL[args.dtype]
@@ -156,9 +161,11 @@ def main(argv=None):
             out[i] = res["err_inf"]
         return out
 
+    # a run smaller than one batch is not padded to a full batch
+    batch_size = min(args.batch_size, -(-args.seeds // args.vector_width) * args.vector_width)
     compile_s = None
     bar = tqdm(total=args.seeds, unit="seed", disable=args.quiet, desc="seeds", smoothing=0.1)
-    for seeds, n in montecarlo.batches(args.seed_start, args.seeds, args.batch_size):
+    for seeds, n in montecarlo.batches(args.seed_start, args.seeds, batch_size):
         tb = time.time()
         res = jax.tree.map(np.asarray, montecarlo.run_batch(cfg, dist, base_key, jnp.asarray(seeds)))
         if compile_s is None:
