@@ -136,7 +136,11 @@ class SeedResult(NamedTuple):
 def run_seed(cfg: MCConfig, dist: DisturbanceParams, base_key, seed) -> SeedResult:
     """One seed: draw the plant's parameters, run the closed loop, reduce its series."""
     scales = draw_scales(seed_keys(base_key, seed).params, cfg.param_error)
-    tr = _trace_seed(cfg, dist, base_key, seed)
+    return reduce_trace(cfg, scales, _trace_seed(cfg, dist, base_key, seed))
+
+
+def reduce_trace(cfg: MCConfig, scales, tr: closedloop.Trace) -> SeedResult:
+    """A run's series -> per-seed statistics (shared by ``run_seed`` and ``run_seed_scaled``)."""
     st = metrics.stats(tr.cte, tr.t)
     finite = jnp.all(jnp.isfinite(tr.s)) & jnp.all(jnp.isfinite(tr.cte))
     inside = (jnp.max(jnp.where(jnp.isfinite(tr.cte), tr.cte, 0.0)) < ENVELOPE_CTE_M) & (
@@ -203,3 +207,11 @@ def hist_quantiles(counts: np.ndarray, qs) -> np.ndarray:
         idx = np.argmax(cum >= np.maximum(q * tot, 1e-12), axis=1)
         out.append(HIST_EDGES[np.minimum(idx + 1, HIST_EDGES.size - 1)])
     return np.stack(out, axis=1)
+
+
+def run_seed_scaled(cfg: MCConfig, dist: DisturbanceParams, base_key, seed, names, scales) -> SeedResult:
+    """One seed with given plant scale factors (coefficient ``names[i]`` times ``scales[i]``, not drawn):
+    the seed's disturbance key and ``run_seed``'s reduction, for sensitivity designs. ``cfg.param_error`` is unused."""
+    plant = perturb(jax.tree.map(jnp.asarray, FALCON), tuple((n, 0.0) for n in names), scales)
+    tr = closedloop._simulate(cfg.sim, plant, FALCON, dist, seed_keys(base_key, seed).disturbance)
+    return reduce_trace(cfg, scales, tr)
