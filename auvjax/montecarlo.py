@@ -17,59 +17,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import closedloop, metrics, params
+from auvjax import closedloop, metrics
 from auvjax.disturbances import DisturbanceParams
-from auvjax.params import FALCON, VehicleParams
 
-# --param-error groups; any single coefficient name is accepted as well.
-GROUPS = {
-    "added_mass": params.ADDED_MASS,
-    "linear_damping": params.LINEAR_DAMPING,
-    "quadratic_damping": params.QUADRATIC_DAMPING,
-    "damping": params.LINEAR_DAMPING + params.QUADRATIC_DAMPING,
-    "mass": ("m",),
-    "buoyancy": ("b",),
-    "cob": ("xB", "yB", "zB"),
-    "restoring": params.RESTORING,
-    "all": params.ADDED_MASS + params.LINEAR_DAMPING + params.QUADRATIC_DAMPING + params.RESTORING,
-}
-PERTURBABLE = GROUPS["all"]
+# the --param-error groups and spec parser live in params (no JAX import); re-exported here
+from auvjax.params import FALCON, GROUPS, PERTURBABLE, VehicleParams, parse_param_error  # noqa: F401
 
 # Per-step histogram of the cross-track error: log-spaced bin edges (m).
 HIST_EDGES = np.concatenate([[0.0], np.logspace(-6, 3, 181)])
 # A seed "diverged" when its state is non-finite or leaves this envelope.
 ENVELOPE_CTE_M = 1e3
 ENVELOPE_PITCH = 0.5 * np.pi - 1e-3
-
-
-def parse_param_error(spec: str) -> tuple[tuple[str, float], ...]:
-    """'added_mass=0.2,damping=0.3' -> ((coefficient, relative error), ...); 'none' -> ()."""
-    spec = spec.strip()
-    if spec in ("none", ""):
-        return ()
-    out: dict[str, float] = {}
-    for item in spec.split(","):
-        name, sep, val = item.partition("=")
-        name = name.strip()
-        if not sep:
-            raise ValueError(f"--param-error items must be NAME=FRACTION, got {item!r}")
-        try:
-            frac = float(val)
-        except ValueError:
-            raise ValueError(f"--param-error {name}: fraction must be a number, got {val!r}") from None
-        if not (0.0 <= frac < 1.0):
-            raise ValueError(f"--param-error {name}: fraction must be in [0, 1), got {frac}")
-        if name in GROUPS:
-            names = GROUPS[name]
-        elif name in PERTURBABLE:
-            names = (name,)
-        else:
-            raise ValueError(
-                f"--param-error: unknown coefficient or group {name!r}; groups: {sorted(GROUPS)}, "
-                f"coefficients: {list(PERTURBABLE)}")
-        for n in names:
-            out[n] = frac
-    return tuple((n, out[n]) for n in PERTURBABLE if n in out)
 
 
 @dataclasses.dataclass(frozen=True)

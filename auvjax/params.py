@@ -63,6 +63,52 @@ LINEAR_DAMPING = ("X_vx", "Y_vy", "Z_vz", "K_wx", "M_wy", "N_wz")
 QUADRATIC_DAMPING = ("X_vxvx", "Y_vyvy", "Z_vzvz", "K_wxwx", "M_wywy", "N_wzwz")
 RESTORING = ("m", "b", "xB", "yB", "zB")
 
+# --param-error groups (plain Python, so CLIs validate a spec before importing JAX);
+# any single coefficient name is accepted as well.
+GROUPS = {
+    "added_mass": ADDED_MASS,
+    "linear_damping": LINEAR_DAMPING,
+    "quadratic_damping": QUADRATIC_DAMPING,
+    "damping": LINEAR_DAMPING + QUADRATIC_DAMPING,
+    "mass": ("m",),
+    "buoyancy": ("b",),
+    "cob": ("xB", "yB", "zB"),
+    "restoring": RESTORING,
+    "all": ADDED_MASS + LINEAR_DAMPING + QUADRATIC_DAMPING + RESTORING,
+}
+PERTURBABLE = GROUPS["all"]
+
+
+def parse_param_error(spec: str) -> tuple[tuple[str, float], ...]:
+    """'added_mass=0.2,damping=0.3' -> ((coefficient, relative error), ...); 'none' -> ()."""
+    spec = spec.strip()
+    if spec in ("none", ""):
+        return ()
+    out: dict[str, float] = {}
+    for item in spec.split(","):
+        name, sep, val = item.partition("=")
+        name = name.strip()
+        if not sep:
+            raise ValueError(f"--param-error items must be NAME=FRACTION, got {item!r}")
+        try:
+            frac = float(val)
+        except ValueError:
+            raise ValueError(f"--param-error {name}: fraction must be a number, got {val!r}") from None
+        if not (0.0 <= frac < 1.0):
+            raise ValueError(f"--param-error {name}: fraction must be in [0, 1), got {frac}")
+        if name in GROUPS:
+            names = GROUPS[name]
+        elif name in PERTURBABLE:
+            names = (name,)
+        else:
+            raise ValueError(
+                f"--param-error: unknown coefficient or group {name!r}; groups: {sorted(GROUPS)}, "
+                f"coefficients: {list(PERTURBABLE)}")
+        for n in names:
+            out[n] = frac
+    return tuple((n, out[n]) for n in PERTURBABLE if n in out)
+
+
 INF = math.inf
 
 
