@@ -1,11 +1,22 @@
-"""Atomic output: write to a temporary file in the same folder, then rename into place."""
+"""Atomic output: write to a temporary file in the same folder, then rename into place.
+
+Every CSV, JSON, PNG and NPZ the package and the experiments write goes through
+``atomic_path``: the data are written to ``.<name>.<random>.tmp<ext>`` next to the target,
+flushed to disk, and ``os.replace``d onto the target (atomic on POSIX within a folder). A run
+killed at any moment leaves either the previous file, no file, or the complete new one, never
+a truncated one; at worst a hidden temporary file stays behind, which ``remove_stale_temps``
+clears when a run starts or resumes in that folder.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
 import tempfile
+
+TMP_MARK = ".tmp"  # temporary names: .<base>.<random>.tmp<ext>
 
 
 @contextlib.contextmanager
@@ -14,14 +25,24 @@ def atomic_path(path: str):
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     base, ext = os.path.splitext(os.path.basename(path))
-    fd, tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=f".tmp{ext}", dir=folder)
+    fd, tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=f"{TMP_MARK}{ext}", dir=folder)
     os.close(fd)
     try:
         yield tmp
+        _fsync(tmp)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def _fsync(path: str) -> None:
+    """Data on disk before the rename, so a crash of the machine cannot expose an empty file."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def write_csv(df, path: str) -> None:
@@ -34,6 +55,24 @@ def write_json(obj, path: str) -> None:
         json.dump(obj, fh, indent=2, sort_keys=True, default=str)
 
 
+def write_npz(path: str, **arrays) -> None:
+    """``numpy.savez_compressed`` through a temporary file (an open handle, so numpy adds no suffix)."""
+    import numpy as np
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+
+
 def save_figure(fig, path: str, dpi: int = 100) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format=os.path.splitext(path)[1].lstrip(".") or "png")
+
+
+def remove_stale_temps(folder: str) -> list[str]:
+    """Delete temporary files ``atomic_path`` left in ``folder`` when a process was killed mid-write."""
+    gone = []
+    for p in glob.glob(os.path.join(glob.escape(folder), f".*{TMP_MARK}*")):
+        if os.path.isfile(p):
+            os.remove(p)
+            gone.append(p)
+    return gone

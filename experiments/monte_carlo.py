@@ -26,6 +26,9 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from auvjax import cli  # noqa: E402  (plain Python: validation runs before JAX is imported)
+
+TOOL = "monte_carlo"
 DEFAULT_PARAM_ERROR = "damping=0.05"
 SUMMARY_METRICS = ("cte_mean_m", "cte_max_m", "cte_min_m", "cte_rms_m", "cte_final_m", "qp_residual_max",
                    "qp_check_max_err", "state_limit_relaxed_steps", "qp_not_converged_steps")
@@ -34,8 +37,8 @@ CHECK_TOL = {"float64": 1e-6, "float32": 1e-4}
 
 def build_parser():
     f = argparse.ArgumentDefaultsHelpFormatter
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-                                formatter_class=lambda prog: f(prog, max_help_position=32))
+    p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                           formatter_class=lambda prog: f(prog, max_help_position=32))
     p.add_argument("--seeds", type=int, default=1000, help="number of seeds (Monte Carlo samples)")
     p.add_argument("--seed-start", type=int, default=0, help="first seed index; seed i is the same run in any chunk")
     p.add_argument("--base-seed", type=int, default=0, help="base PRNG key; seed i uses fold_in(key(base), i)")
@@ -50,68 +53,47 @@ def build_parser():
     p.add_argument("--dtype", default="float64", help="float64 or float32")
     p.add_argument("--qp-iters", type=int, default=100, help="ADMM iterations per warm-started QP (static)")
     p.add_argument("--check", default="all",
-                   help="ProxSuite check: 'all' QPs, K = all QPs of the first K seeds, or 'none'")
+                   help="ProxSuite check: 'all' QPs, K = all QPs of the first K seeds, or 'none' "
+                        "(diverged seeds are not checked)")
     p.add_argument("--batch-size", type=int, default=64, help="seeds per compiled vmapped batch")
     p.add_argument("--vector-width", type=int, default=1,
                    help="seeds vmapped together inside a batch (must divide --batch-size); 1 keeps every seed "
                         "bit-identical across batchings and was fastest on the 2-core CPU")
     p.add_argument("--save-traces", type=int, default=0, help="keep full time series of the first K seeds (traces.npz)")
     p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole trajectory)")
-    p.add_argument("--out", default=None,
-                   help="output folder (default: results/monte_carlo/<trajectory>_<disturbance>_<plant>_..._<seeds>)")
+    cli.add_out_options(p, resume=True,
+                        help_out="output folder (default: results/monte_carlo/<trajectory>_<disturbance>_<plant>_"
+                                 "..._<seeds>); each finished batch is saved in <out>/batches/ until the run ends")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
-def validate(p, a):
-    """Every check before any work or any file; p.error prints one line and exits 2."""
-    from auvjax import closedloop, disturbances, montecarlo, trajectories
-
-    if a.seeds < 1 or a.seeds > 10_000_000:
-        p.error(f"--seeds must be between 1 and 10000000, got {a.seeds}")
-    if a.seed_start < 0:
-        p.error(f"--seed-start must be >= 0, got {a.seed_start}")
-    if a.batch_size < 1 or a.batch_size > 65536:
-        p.error(f"--batch-size must be between 1 and 65536, got {a.batch_size}")
-    if a.qp_iters < 1 or a.qp_iters > 100_000:
-        p.error(f"--qp-iters must be between 1 and 100000, got {a.qp_iters}")
+def validate(a):
+    """Every check before any work or any file, without importing JAX; raises cli.UsageError."""
+    cli.int_range("--seeds", a.seeds, 1, cli.MAX_SEEDS)
+    cli.seed_range(a.seed_start, a.seeds)
+    cli.int_range("--base-seed", a.base_seed, 0, 2**63 - 1)
+    cli.int_range("--batch-size", a.batch_size, 1, cli.MAX_BATCH)
+    cli.int_range("--qp-iters", a.qp_iters, 1, cli.MAX_QP_ITERS)
     if a.vector_width < 1 or a.batch_size % a.vector_width:
-        p.error(f"--vector-width must be a positive divisor of --batch-size ({a.batch_size}), got {a.vector_width}")
-    if a.save_traces < 0:
-        p.error(f"--save-traces must be >= 0, got {a.save_traces}")
-    if a.steps is not None and a.steps < 11:
-        p.error(f"--steps must be at least 11 (statistics start at 5 s = step 10), got {a.steps}")
-    if a.plant not in closedloop.PLANTS:
-        p.error(f"--plant must be one of {', '.join(closedloop.PLANTS)}, got {a.plant!r}")
-    if a.dtype not in CHECK_TOL:
-        p.error(f"--dtype must be float64 or float32, got {a.dtype!r}")
-    if a.check not in ("all", "none"):
-        try:
-            k = int(a.check)
-        except ValueError:
-            p.error(f"--check must be 'all', 'none' or a non-negative number of seeds, got {a.check!r}")
-        if k < 0:
-            p.error(f"--check must be 'all', 'none' or a non-negative number of seeds, got {a.check!r}")
-    try:
-        traj = trajectories.get(a.trajectory)
-        dist = disturbances.parse(a.disturbance)
-        perr = montecarlo.parse_param_error(a.param_error)
-    except ValueError as e:
-        msg = str(e)
-        opt = "--trajectory" if "trajectory" in msg else "--disturbance" if "disturbance" in msg else ""
-        p.error(f"{opt} {msg}".strip() if not msg.startswith("--") else msg)
+        raise cli.UsageError(f"--vector-width must be a positive divisor of --batch-size ({a.batch_size}), "
+                             f"got {a.vector_width}")
+    cli.int_range("--save-traces", a.save_traces, 0, cli.MAX_BATCH)
+    if a.steps is not None and not 11 <= a.steps <= cli.MAX_STEPS:
+        raise cli.UsageError(f"--steps must be an integer from 11 (statistics start at 5 s = step 10) "
+                             f"to {cli.MAX_STEPS}, got {a.steps}")
+    cli.trajectory(a.trajectory)
+    cli.disturbance(a.disturbance)
+    cli.plant(a.plant)
+    cli.dtype(a.dtype)
+    cli.count_or_all("--check", a.check)
+    perr = cli.param_error(a.param_error)
     if a.out is None:
         tag = a.param_error.replace("=", "").replace(",", "-").replace(".", "p")
         a.out = os.path.join("results", "monte_carlo",
                              f"{a.trajectory}_{a.disturbance}_{a.plant}_{tag}_{a.dtype}_s{a.seeds}")
-    parent = os.path.dirname(os.path.abspath(a.out)) or "."
-    probe = a.out if os.path.isdir(a.out) else parent
-    while not os.path.exists(probe):
-        probe = os.path.dirname(probe)
-    if not os.access(probe, os.W_OK):
-        p.error(f"--out {a.out!r} is not writable")
-    return traj, dist, perr
+    return perr
 
 
 def git_commit():
@@ -122,23 +104,100 @@ def git_commit():
         return "unknown"
 
 
+# SeedResult fields that are per-step series: reduced (cte_bins) or checked (the rest), not saved
+SERIES = ("cte_bins", "s", "v", "qp_x", "qp_relaxed")
+
+
+def batch_arrays(res, seeds, n, steps, n_bins):
+    """What the tables need from one computed batch (rows [:n] are real seeds): every per-seed
+    field of ``SeedResult``, the seeds, and the per-step histogram of the seeds that did not diverge."""
+    import numpy as np
+
+    b = {f: np.asarray(getattr(res, f))[:n] for f in res._fields if f not in SERIES}
+    b["seed"] = np.asarray(seeds[:n], dtype=np.int64)
+    hist = np.zeros((steps, n_bins), dtype=np.int64)
+    for i in range(n):
+        if not b["diverged"][i]:
+            np.add.at(hist, (np.arange(steps), res.cte_bins[i]), 1)
+    b["hist"] = hist
+    b["check_seed"] = np.zeros(0, dtype=np.int64)  # filled by the ProxSuite check
+    b["check_err"] = np.zeros((0, steps))
+    return b
+
+
+def seed_rows(b, names):
+    """per_seed.csv rows of one batch; a diverged seed keeps its inputs and QP counts, its metrics stay empty."""
+    nan = float("nan")
+    err_max = {int(s): float(e.max()) for s, e in zip(b["check_seed"], b["check_err"])}
+    rows = []
+    for i, seed in enumerate(b["seed"].tolist()):
+        div = bool(b["diverged"][i])
+        row = {"seed": seed}
+        row.update({f"scale_{nm}": float(b["scales"][i, j]) for j, nm in enumerate(names)})
+        for col, key in (("cte_mean_m", "cte_mean"), ("cte_max_m", "cte_max"), ("cte_min_m", "cte_min"),
+                         ("cte_rms_m", "cte_rms"), ("cte_final_m", "cte_final"),
+                         ("qp_residual_max", "qp_residual_max")):
+            row[col] = nan if div else float(b[key][i])
+        row["qp_check_max_err"] = err_max.get(seed, nan)
+        row["state_limit_relaxed_steps"] = int(b["relaxed_steps"][i])
+        row["qp_not_converged_steps"] = int(b["not_converged_steps"][i])
+        row["diverged"] = div
+        rows.append(row)
+    return rows
+
+
+def summarize(per_seed):
+    """summary.csv: each metric over the seeds that did not diverge; the row 'diverged' counts them
+    (n = all seeds, mean = the fraction that diverged)."""
+    import pandas as pd
+
+    from auvjax import montecarlo
+
+    ok = per_seed[~per_seed.diverged]
+    rows = []
+    for m in SUMMARY_METRICS:
+        rows.append(_describe(m, ok[m].dropna().to_numpy(dtype=float), montecarlo.ci95_mean))
+    rows.append(_describe("diverged", per_seed.diverged.to_numpy(dtype=float), montecarlo.ci95_mean))
+    cols = ["metric", "n", "mean", "std", "min", "p05", "p50", "p95", "max", "ci95_low", "ci95_high"]
+    return pd.DataFrame(rows, columns=cols)
+
+
+def _describe(name, x, ci95):
+    import numpy as np
+
+    if x.size == 0:
+        return {"metric": name, "n": 0}
+    lo, hi = ci95(x)
+    return dict(metric=name, n=x.size, mean=x.mean(), std=x.std(ddof=1) if x.size > 1 else float("nan"),
+                min=x.min(), p05=np.quantile(x, 0.05), p50=np.quantile(x, 0.5), p95=np.quantile(x, 0.95),
+                max=x.max(), ci95_low=lo, ci95_high=hi)
+
+
+OUTPUTS = ("per_seed.csv", "summary.csv", "cte_time.csv", "config.json", "traces.npz", "cte_time.png",
+           "cte_hist.png", "paths_3d.png")
+
+
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
+    with cli.usage_errors(parser):
+        perr = validate(args)
+        options = cli.options(args)
+        out_state = cli.check_out(args.out, TOOL, options, cli.defaults(parser), overwrite=args.overwrite,
+                                  resume=args.resume)
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    traj, dist, perr = validate(parser, args)
-
     import jax.numpy as jnp
     import numpy as np
     import pandas as pd
     import proxsuite
     from tqdm import tqdm
 
-    from auvjax import check, closedloop, disturbances, io, montecarlo, qp
+    from auvjax import check, closedloop, disturbances, io, montecarlo, qp, runstore, trajectories
     from auvjax.params import FALCON
 
+    traj, dist = trajectories.get(args.trajectory), disturbances.parse(args.disturbance)
     sim = closedloop.SimConfig(trajectory=traj, plant=args.plant, dtype=args.dtype, n_steps=args.steps,
                                qp=qp.Settings(iters=args.qp_iters))
     cfg = montecarlo.MCConfig(sim=sim, param_error=perr, vector_width=args.vector_width)
@@ -146,89 +205,85 @@ def main(argv=None):
     n_check = args.seeds if args.check == "all" else 0 if args.check == "none" else min(int(args.check), args.seeds)
     tol = CHECK_TOL[args.dtype]
     names = [n for n, _ in perr]
+    n_bins = montecarlo.HIST_EDGES.size - 1
+
+    store = runstore.RunStore.open(args.out, TOOL, options, outputs=OUTPUTS, resume=out_state.resume)
+    saved = set(store.completed()) if out_state.resume else set()
+    if args.resume and not out_state.found:
+        print(f"--resume: no run in {args.out} yet, starting it", file=sys.stderr)
 
     t0 = time.time()
-    rows, check_errs = [], []
-    hist = np.zeros((sim.steps, montecarlo.HIST_EDGES.size - 1), dtype=np.int64)
+    done = {}  # first seed of a batch -> its arrays (batch_arrays, plus the check)
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)  # ProxSuite overlaps the next JAX batch
     pending = []
 
-    def run_checks(batch_np, idx):
-        out = {}
+    def check_and_save(lo, b, series, idx):
+        errs = []
         for i in idx:
-            q = closedloop.qp_data_from_states(sim, batch_np["s"][i], batch_np["v"][i])
-            res = check.check_many(q, batch_np["qp_x"][i], batch_np["qp_relaxed"][i], penalty=sim.qp.penalty)
-            out[i] = res["err_inf"]
-        return out
+            q = closedloop.qp_data_from_states(sim, series["s"][i], series["v"][i])
+            res = check.check_many(q, series["qp_x"][i], series["qp_relaxed"][i], penalty=sim.qp.penalty)
+            errs.append(res["err_inf"])
+        b["check_seed"] = b["seed"][np.asarray(idx, dtype=np.int64)]
+        b["check_err"] = np.stack(errs)
+        store.save(lo, b)
 
     # a run smaller than one batch is not padded to a full batch
     batch_size = min(args.batch_size, -(-args.seeds // args.vector_width) * args.vector_width)
-    compile_s = None
+    compile_s, n_loaded = None, 0
     bar = tqdm(total=args.seeds, unit="seed", disable=args.quiet, desc="seeds", smoothing=0.1)
     for seeds, n in montecarlo.batches(args.seed_start, args.seeds, batch_size):
+        lo = int(seeds[0])
+        if lo in saved:
+            b = store.load(lo)
+            if b is not None and np.array_equal(b.get("seed"), seeds[:n]) and b["hist"].shape == (sim.steps, n_bins):
+                done[lo] = b
+                n_loaded += 1
+                bar.update(n)
+                continue
+            print(f"warning: {store.path(lo)} unreadable or not this run's, computing it again", file=sys.stderr)
         tb = time.time()
         res = jax.tree.map(np.asarray, montecarlo.run_batch(cfg, dist, base_key, jnp.asarray(seeds)))
         if compile_s is None:
             compile_s = time.time() - tb
-        batch_rows = []
-        for i in range(n):
-            div = bool(res.diverged[i])
-            row = {"seed": int(seeds[i])}
-            row.update({f"scale_{nm}": float(res.scales[i, j]) for j, nm in enumerate(names)})
-            for col, val in (("cte_mean_m", res.cte_mean), ("cte_max_m", res.cte_max), ("cte_min_m", res.cte_min),
-                             ("cte_rms_m", res.cte_rms), ("cte_final_m", res.cte_final)):
-                row[col] = float("nan") if div else float(val[i])
-            row["qp_residual_max"] = float(res.qp_residual_max[i])
-            row["qp_check_max_err"] = float("nan")
-            row["state_limit_relaxed_steps"] = int(res.relaxed_steps[i])
-            row["qp_not_converged_steps"] = int(res.not_converged_steps[i])
-            row["diverged"] = div
-            batch_rows.append(row)
-            if not div:
-                np.add.at(hist, (np.arange(sim.steps), res.cte_bins[i]), 1)
-        to_check = [i for i in range(n) if seeds[i] - args.seed_start < n_check]
+        b = done[lo] = batch_arrays(res, seeds, n, sim.steps, n_bins)
+        to_check = [i for i in range(n) if seeds[i] - args.seed_start < n_check and not b["diverged"][i]]
         if to_check:
-            small = {k: getattr(res, k) for k in ("s", "v", "qp_x", "qp_relaxed")}
-            pending.append((batch_rows, pool.submit(run_checks, small, to_check)))
-        rows.extend(batch_rows)
+            series = {k: getattr(res, k) for k in ("s", "v", "qp_x", "qp_relaxed")}
+            pending.append(pool.submit(check_and_save, lo, b, series, to_check))
+        else:
+            store.save(lo, b)
         bar.update(n)
-    for batch_rows, fut in pending:
-        for i, errs in fut.result().items():
-            batch_rows[i]["qp_check_max_err"] = float(errs.max())
-            check_errs.append(errs)
+    for fut in pending:
+        fut.result()
     pool.shutdown()
     bar.close()
     wall = time.time() - t0
 
-    per_seed = pd.DataFrame(rows)
+    batches = [done[lo] for lo in sorted(done)]
+    per_seed = pd.DataFrame([row for b in batches for row in seed_rows(b, names)])
+    summary = summarize(per_seed)
     ok = per_seed[~per_seed.diverged]
-    summary = []
-    for m in SUMMARY_METRICS:
-        x = ok[m].dropna().to_numpy(dtype=float)
-        if x.size == 0:
-            summary.append({"metric": m, "n": 0})
-            continue
-        lo, hi = montecarlo.ci95_mean(x)
-        summary.append(dict(metric=m, n=x.size, mean=x.mean(), std=x.std(ddof=1) if x.size > 1 else float("nan"),
-                            min=x.min(), p05=np.quantile(x, 0.05), p50=np.quantile(x, 0.5),
-                            p95=np.quantile(x, 0.95), max=x.max(), ci95_low=lo, ci95_high=hi))
-    summary = pd.DataFrame(summary, columns=["metric", "n", "mean", "std", "min", "p05", "p50", "p95", "max",
-                                             "ci95_low", "ci95_high"])
-    errs = np.concatenate(check_errs) if check_errs else np.zeros(0)
-    qp_check = dict(n_qps_checked=int(errs.size), n_seeds_checked=n_check, tolerance=tol,
-                    max_err=float(errs.max()) if errs.size else None,
+    hist = np.sum([b["hist"] for b in batches], axis=0)
+    errs = np.concatenate([b["check_err"].reshape(-1) for b in batches])
+    qp_check = dict(n_qps_checked=int(errs.size), n_seeds_checked=int(sum(b["check_seed"].size for b in batches)),
+                    tolerance=tol, max_err=float(errs.max()) if errs.size else None,
                     p99_err=float(np.quantile(errs, 0.99)) if errs.size else None,
                     n_over_tolerance=int((errs > tol).sum()))
+    n_div = int(per_seed.diverged.sum())
     config = dict(options=vars(args), param_error=dict(perr), git_commit=git_commit(),
                   versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
                                 proxsuite=getattr(proxsuite, "__version__", "unknown"), pandas=pd.__version__),
                   device=str(jax.devices()[0]), wall_s=wall, first_batch_s_incl_compile=compile_s,
-                  seeds_per_s=args.seeds / wall, n_diverged=int(per_seed.diverged.sum()), qp_check=qp_check,
+                  seeds_per_s=args.seeds / wall, batches_resumed=n_loaded, n_diverged=n_div, qp_check=qp_check,
                   ci_method="normal approximation: mean +- 1.959964 std / sqrt(n), diverged seeds excluded")
 
-    os.makedirs(args.out, exist_ok=True)
     io.write_csv(per_seed, os.path.join(args.out, "per_seed.csv"))
     io.write_csv(summary, os.path.join(args.out, "summary.csv"))
+    q = montecarlo.hist_quantiles(hist, (0.05, 0.5, 0.95)) if len(ok) else None
+    if q is not None:
+        io.write_csv(pd.DataFrame({"t_s": np.arange(sim.steps) * sim.mpc.T, "cte_p05_m": q[:, 0],
+                                   "cte_p50_m": q[:, 1], "cte_p95_m": q[:, 2]}),
+                     os.path.join(args.out, "cte_time.csv"))
     io.write_json(config, os.path.join(args.out, "config.json"))
     if args.save_traces > 0 or not args.no_figures:
         k = min(max(args.save_traces, 3), args.seeds)
@@ -236,40 +291,41 @@ def main(argv=None):
                                                                                      args.seed_start + k)))
         if args.save_traces > 0:
             keep = min(args.save_traces, args.seeds)
-            with io.atomic_path(os.path.join(args.out, "traces.npz")) as tmp:
-                np.savez_compressed(tmp, seeds=np.arange(args.seed_start, args.seed_start + keep),
-                                    **{f: getattr(tr, f)[:keep] for f in closedloop.Trace._fields})
+            io.write_npz(os.path.join(args.out, "traces.npz"), seeds=np.arange(args.seed_start, args.seed_start + keep),
+                         **{f: getattr(tr, f)[:keep] for f in closedloop.Trace._fields})
         if not args.no_figures:
             from auvjax import plots
 
             nominal = jax.tree.map(np.asarray, closedloop.simulate(sim, FALCON, FALCON,
                                                                    disturbances.DisturbanceParams()))
-            q = montecarlo.hist_quantiles(hist, (0.05, 0.5, 0.95)) if len(ok) else None
             plots.mc_cte_band(nominal.t, q, nominal.cte, f"{len(ok)} seeds", os.path.join(args.out, "cte_time.png"))
             plots.mc_histograms(ok, os.path.join(args.out, "cte_hist.png"))
             ref = np.asarray(jax.vmap(traj)(jnp.asarray(nominal.t)))
             plots.paths_3d({f"seed {args.seed_start + i}": {"s": tr.s[i]} for i in range(k)}, ref,
                            f"{args.trajectory}, {args.plant} plant, first {k} seeds",
                            os.path.join(args.out, "paths_3d.png"))
+    store.finish()
 
     pd.set_option("display.width", 160)
     print(summary.set_index("metric").round(5).to_string())
-    print(f"\n{args.seeds} seeds in {wall:.1f} s ({args.seeds / wall:.2f} seeds/s; first batch incl. compile "
-          f"{compile_s:.1f} s); diverged: {config['n_diverged']}")
+    first = "" if compile_s is None else f"; first batch incl. compile {compile_s:.1f} s"
+    resumed = f"; {n_loaded} batches loaded from an earlier run" if n_loaded else ""
+    print(f"\n{args.seeds} seeds in {wall:.1f} s ({args.seeds / wall:.2f} seeds/s{first}{resumed}); "
+          f"summary over {len(ok)} seeds, {n_div} diverged excluded")
     if errs.size:
         print(f"ProxSuite check: {errs.size} QPs, max err {errs.max():.2e}, p99 {np.quantile(errs, 0.99):.2e}, "
               f"{qp_check['n_over_tolerance']} over {tol:g}")
-    warn = []
-    if config["n_diverged"]:
-        warn.append(f"{config['n_diverged']} seeds diverged (excluded from the summary)")
+    if n_div:
+        cli.warn(f"{n_div} of {args.seeds} seeds diverged: their metrics are empty in per_seed.csv and the "
+                 f"summary excludes them (row 'diverged' counts them)")
     if per_seed.state_limit_relaxed_steps.sum():
-        warn.append(f"{int(per_seed.state_limit_relaxed_steps.sum())} QP steps relaxed state limits")
+        cli.warn(f"{int(per_seed.state_limit_relaxed_steps.sum())} QP steps relaxed state limits "
+                 f"(in {int((per_seed.state_limit_relaxed_steps > 0).sum())} seeds)")
     if per_seed.qp_not_converged_steps.sum():
-        warn.append(f"{int(per_seed.qp_not_converged_steps.sum())} QP steps did not converge")
+        cli.warn(f"{int(per_seed.qp_not_converged_steps.sum())} QP steps did not converge "
+                 f"(in {int((per_seed.qp_not_converged_steps > 0).sum())} seeds)")
     if qp_check["n_over_tolerance"]:
-        warn.append(f"{qp_check['n_over_tolerance']} QPs differ from ProxSuite by more than {tol:g}")
-    for w in warn:
-        print(f"warning: {w}", file=sys.stderr)
+        cli.warn(f"{qp_check['n_over_tolerance']} QPs differ from ProxSuite by more than {tol:g}")
     print(f"outputs in {args.out}/")
     return 0
 

@@ -1,0 +1,273 @@
+"""Command-line validation shared by the experiment scripts: one line on stderr, exit 2, nothing written.
+
+Every CLI in ``experiments/`` checks all of its options before any work and before it creates
+any file or folder. A bad option ends the program with one line on stderr that names the
+option, the value received and what is allowed, exit status 2, and no traceback. This module
+imports only the standard library, NumPy and ``auvjax.params`` (never JAX), so a bad command
+fails in a fraction of a second. Name tables that live in JAX modules are repeated here
+(``TRAJECTORIES``, ``DISTURBANCES``, ``PLANTS``, ``DTYPES``); a test keeps them equal.
+
+Use from a script::
+
+    from auvjax import cli, runstore
+
+    parser = cli.ArgumentParser(description=...)          # one-line errors for argparse's own checks too
+    parser.add_argument("--seeds", type=int, default=100)
+    cli.add_out_options(parser, default=None, resume=True)  # --out, --overwrite, --resume
+    args = parser.parse_args(argv)
+    with cli.usage_errors(parser):                        # UsageError -> one line, exit 2
+        cli.int_range("--seeds", args.seeds, 1, cli.MAX_SEEDS)
+        traj = cli.trajectory(args.trajectory)            # returns the validated name
+        perr = cli.param_error(args.param_error)           # ((coefficient, fraction), ...)
+        options = cli.options(args)                       # what identifies the run
+        out = cli.check_out(args.out, "my_tool", options, cli.defaults(parser),
+                            overwrite=args.overwrite, resume=args.resume)
+    import jax                                            # only now: the work
+    store = runstore.RunStore.open(args.out, "my_tool", options, outputs=("table.csv",), resume=out.resume)
+
+Validators (each returns the validated value or raises ``UsageError``, whose text starts with
+the option's name):
+
+- ``int_range(option, value, lo, hi) -> int``; ``number(option, value, lo=None, hi=None, lo_open=False)
+  -> float`` (finite, within the bounds)
+- ``choice(option, value, allowed) -> str``; ``trajectory(name)``, ``plant(name)``, ``dtype(name)``
+- ``disturbance(spec, option="--disturbance") -> str``: 'none' or a '+'-sum of random, current, wave
+- ``param_error(spec, option="--param-error") -> tuple[(coefficient, fraction), ...]``: unknown
+  coefficient or group, malformed item, fraction outside [0, 1)
+- ``count_or_all(option, value) -> "all" | "none" | int``: e.g. ``--check``
+- ``seed_range(seed_start, seeds)``: seed indices must fit the 32-bit ``fold_in`` data
+- ``options(args, exclude=OUTPUT_ONLY) -> dict``: the options that define a run (everything but
+  where and how outputs are shown: --out, --quiet, --overwrite, --resume, --no-figures,
+  --save-traces); ``defaults(parser) -> dict``
+- ``check_out(path, tool, options, defaults, overwrite=False, resume=False, option="--out") -> OutState``:
+  refuses a path that is a file, lies under a file, or is not writable; a folder that holds a run of
+  another tool or with other options (unless ``overwrite``); ``resume`` with other options;
+  ``resume`` together with ``overwrite``. Rerunning the same options is allowed (outputs replaced).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import sys
+import tempfile
+from typing import NamedTuple
+
+from auvjax import params, runstore
+
+# Names defined in JAX modules, repeated so validation does not import JAX (tests/test_reliability.py
+# checks them against trajectories.TRAJECTORIES, disturbances.PAPER, closedloop.PLANTS).
+TRAJECTORIES = ("raster", "sinusoid")
+DISTURBANCES = ("random", "current", "wave")
+PLANTS = ("kinematic", "dynamic")
+DTYPES = ("float64", "float32")
+
+MAX_SEEDS = 10_000_000
+MAX_BATCH = 65_536
+MAX_QP_ITERS = 100_000
+MAX_STEPS = 100_000
+SEED_SPACE = 2**32  # fold_in folds 32-bit data: seed indices beyond it would repeat
+
+# Options that say where and how outputs are shown, not what is computed.
+OUTPUT_ONLY = ("out", "quiet", "overwrite", "resume", "no_figures", "save_traces")
+
+
+class UsageError(ValueError):
+    """Bad command-line input; the message starts with the option's name."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``prog: error: <message> (see --help)``, exit 2."""
+
+    def error(self, message):
+        line = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {line} (see --help)\n")
+
+
+@contextlib.contextmanager
+def usage_errors(parser: argparse.ArgumentParser):
+    """Turn a ``UsageError`` raised inside the block into ``parser.error`` (one line, exit 2)."""
+    try:
+        yield
+    except UsageError as e:
+        parser.error(str(e))
+
+
+def add_out_options(parser, default=None, resume=False, help_out="output folder"):
+    """--out, --overwrite and (``resume=True``) --resume with the shared meaning."""
+    parser.add_argument("--out", default=default, help=help_out)
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a run of other options in --out (the same options replace it anyway)")
+    if resume:
+        parser.add_argument("--resume", action="store_true",
+                            help="continue the killed run in --out from its saved batches (same options only); "
+                                 "starts it if --out holds no run")
+
+
+def int_range(option: str, value: int, lo: int, hi: int) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
+        raise UsageError(f"{option} must be an integer from {lo} to {hi}, got {value!r}")
+    return value
+
+
+def number(option: str, value: float, lo: float | None = None, hi: float | None = None,
+           lo_open: bool = False) -> float:
+    """A finite float within [lo, hi] ((lo, hi] with ``lo_open``)."""
+    ok = isinstance(value, (int, float)) and math.isfinite(value)
+    if ok and lo is not None:
+        ok = value > lo if lo_open else value >= lo
+    if ok and hi is not None:
+        ok = value <= hi
+    if not ok:
+        lo_s = "" if lo is None else (f" > {lo:g}" if lo_open else f" >= {lo:g}")
+        hi_s = "" if hi is None else f" <= {hi:g}"
+        both = " and".join(s for s in (lo_s, hi_s) if s)
+        raise UsageError(f"{option} must be a finite number{both}, got {value!r}")
+    return float(value)
+
+
+def choice(option: str, value: str, allowed) -> str:
+    if value not in allowed:
+        raise UsageError(f"{option} must be one of {', '.join(allowed)}, got {value!r}")
+    return value
+
+
+def trajectory(name: str, option: str = "--trajectory") -> str:
+    return choice(option, name, TRAJECTORIES)
+
+
+def plant(name: str, option: str = "--plant") -> str:
+    return choice(option, name, PLANTS)
+
+
+def dtype(name: str, option: str = "--dtype") -> str:
+    return choice(option, name, DTYPES)
+
+
+def disturbance(spec: str, option: str = "--disturbance") -> str:
+    """The grammar of ``disturbances.parse``: 'none' or a '+'-sum of the paper's disturbances."""
+    if spec.strip() == "none":
+        return spec
+    bad = [p.strip() for p in spec.split("+") if p.strip() not in DISTURBANCES]
+    if bad:
+        raise UsageError(f"{option} must be 'none' or a '+'-sum of {', '.join(DISTURBANCES)} "
+                         f"(e.g. random+current), got {spec!r}")
+    return spec
+
+
+def param_error(spec: str, option: str = "--param-error") -> tuple[tuple[str, float], ...]:
+    """``params.parse_param_error`` with its ValueError turned into a UsageError naming the option."""
+    try:
+        return params.parse_param_error(spec)
+    except ValueError as e:
+        msg = str(e)
+        raise UsageError(msg if msg.startswith(option) else f"{option}: {msg}") from None
+
+
+def count_or_all(option: str, value: str) -> str | int:
+    """'all', 'none' or a non-negative integer."""
+    if value in ("all", "none"):
+        return value
+    try:
+        k = int(value)
+    except ValueError:
+        k = -1
+    if k < 0:
+        raise UsageError(f"{option} must be 'all', 'none' or a non-negative number of seeds, got {value!r}")
+    return k
+
+
+def seed_range(seed_start: int, seeds: int) -> None:
+    int_range("--seed-start", seed_start, 0, SEED_SPACE - 1)
+    if seed_start + seeds > SEED_SPACE:
+        raise UsageError(f"--seed-start + --seeds must be at most {SEED_SPACE} (seed indices are 32-bit), "
+                         f"got {seed_start} + {seeds}")
+
+
+def options(args: argparse.Namespace, exclude=OUTPUT_ONLY) -> dict:
+    """The options that identify a run (JSON-normalised), i.e. all but those in ``exclude``."""
+    return _normal({k: v for k, v in vars(args).items() if k not in exclude})
+
+
+def defaults(parser: argparse.ArgumentParser) -> dict:
+    return _normal({a.dest: a.default for a in parser._actions if a.dest != "help"})
+
+
+def _normal(obj):
+    return json.loads(json.dumps(obj, default=str))
+
+
+class OutState(NamedTuple):
+    found: bool  # the folder holds a run of the same tool and options
+    resume: bool  # continue it from its saved batches
+
+
+def check_out(path: str, tool: str, options: dict, defaults: dict | None = None, overwrite: bool = False,
+              resume: bool = False, option: str = "--out") -> OutState:
+    """Validate an output folder without creating anything (see the module docstring)."""
+    if resume and overwrite:
+        raise UsageError("--resume continues the run in --out and --overwrite replaces it: give one of them")
+    _writable_folder(path, option)
+    stored = runstore.read_identity(path)
+    if stored is None:
+        return OutState(found=False, resume=False)
+    if stored.get("tool") not in (None, tool):
+        if overwrite:
+            return OutState(found=False, resume=False)
+        raise UsageError(f"{option} {path!r} holds a {stored['tool']} run, not a {tool} run; "
+                         f"choose another {option} or pass --overwrite to replace it")
+    diff = _differences(stored.get("options"), options, defaults or {})
+    if diff:
+        if resume:
+            raise UsageError(f"--resume: {option} {path!r} holds a run with other options ({diff}); resume "
+                             f"with the options it was started with, or drop --resume and pass --overwrite")
+        if not overwrite:
+            raise UsageError(f"{option} {path!r} holds a run with other options ({diff}); "
+                             f"choose another {option} or pass --overwrite to replace it")
+        return OutState(found=False, resume=False)
+    return OutState(found=True, resume=resume)
+
+
+def _differences(stored, current: dict, defaults: dict) -> str:
+    """'--seeds 8 there, 16 here; ...' or '' when the runs agree. An option missing from a run
+    stored by an older version counts as its default."""
+    if not isinstance(stored, dict):
+        return "options unreadable"
+    out = []
+    for k in sorted(set(stored) | set(current)):
+        there = stored.get(k, defaults.get(k))
+        here = current.get(k, defaults.get(k))
+        if there != here:
+            out.append(f"--{k.replace('_', '-')} {_show(there)} there, {_show(here)} here")
+    return "; ".join(out)
+
+
+def _show(v):
+    return "unset" if v is None else str(v)
+
+
+def _writable_folder(path: str, option: str) -> None:
+    """``path`` is, or can become, a folder we can write to; probes without leaving anything."""
+    if not path:
+        raise UsageError(f"{option} must be a folder path, got {path!r}")
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise UsageError(f"{option} {path!r} is a file, not a folder")
+    probe = os.path.abspath(path)
+    while not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.path.isdir(probe):
+        raise UsageError(f"{option} {path!r} cannot be created: {probe!r} is a file")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".write-probe.", dir=probe)
+        os.close(fd)
+        os.remove(tmp)
+    except OSError as e:
+        raise UsageError(f"{option} {path!r} is not writable ({probe!r}: {e.strerror})") from None
+
+
+def warn(message: str) -> None:
+    """An end-of-run warning on stderr (the run still exits 0)."""
+    print(f"warning: {message}", file=sys.stderr)
