@@ -23,7 +23,8 @@ Use from a script::
         out = cli.check_out(args.out, "my_tool", options, cli.defaults(parser),
                             overwrite=args.overwrite, resume=args.resume)
     import jax                                            # only now: the work
-    store = runstore.RunStore.open(args.out, "my_tool", options, outputs=("table.csv",), resume=out.resume)
+    store = runstore.RunStore.open(args.out, "my_tool", options, resume=out.resume,
+                                   outputs=("table.csv",) if out.replace else ())  # stale files of other options
 
 Validators (each returns the validated value or raises ``UsageError``, whose text starts with
 the option's name):
@@ -203,6 +204,7 @@ def _normal(obj):
 class OutState(NamedTuple):
     found: bool  # the folder holds a run of the same tool and options
     resume: bool  # continue it from its saved batches
+    replace: bool = False  # --overwrite of a run with other options: remove its outputs first
 
 
 def check_out(path: str, tool: str, options: dict, defaults: dict | None = None, overwrite: bool = False,
@@ -216,7 +218,7 @@ def check_out(path: str, tool: str, options: dict, defaults: dict | None = None,
         return OutState(found=False, resume=False)
     if stored.get("tool") not in (None, tool):
         if overwrite:
-            return OutState(found=False, resume=False)
+            return OutState(found=False, resume=False, replace=True)
         raise UsageError(f"{option} {path!r} holds a {stored['tool']} run, not a {tool} run; "
                          f"choose another {option} or pass --overwrite to replace it")
     diff = _differences(stored.get("options"), options, defaults or {})
@@ -227,7 +229,7 @@ def check_out(path: str, tool: str, options: dict, defaults: dict | None = None,
         if not overwrite:
             raise UsageError(f"{option} {path!r} holds a run with other options ({diff}); "
                              f"choose another {option} or pass --overwrite to replace it")
-        return OutState(found=False, resume=False)
+        return OutState(found=False, resume=False, replace=True)
     return OutState(found=True, resume=resume)
 
 

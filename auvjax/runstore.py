@@ -70,7 +70,8 @@ class RunStore:
     @classmethod
     def open(cls, folder: str, tool: str, options: dict, outputs=(), resume: bool = False) -> RunStore:
         """Create ``folder`` and record the run's identity. A fresh start (``resume=False``) first
-        removes the batches and the tool's ``outputs`` (file names) of the run that was there."""
+        removes the saved batches; ``outputs`` (file names) are removed too (pass the tool's outputs
+        when ``--overwrite`` replaces a run of other options, so none of its files stay behind)."""
         store = cls(folder)
         os.makedirs(folder, exist_ok=True)
         io.remove_stale_temps(folder)
@@ -78,10 +79,10 @@ class RunStore:
             io.remove_stale_temps(store.batch_dir)
         if not resume:
             shutil.rmtree(store.batch_dir, ignore_errors=True)
-            for name in outputs:
-                p = os.path.join(folder, name)
-                if os.path.isfile(p):
-                    os.remove(p)
+        for name in outputs:
+            p = os.path.join(folder, name)
+            if os.path.isfile(p):
+                os.remove(p)
         io.write_json({"tool": tool, "options": options, "format": FORMAT}, os.path.join(folder, RUN_FILE))
         return store
 

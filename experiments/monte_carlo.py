@@ -207,7 +207,8 @@ def main(argv=None):
     names = [n for n, _ in perr]
     n_bins = montecarlo.HIST_EDGES.size - 1
 
-    store = runstore.RunStore.open(args.out, TOOL, options, outputs=OUTPUTS, resume=out_state.resume)
+    store = runstore.RunStore.open(args.out, TOOL, options, resume=out_state.resume,
+                                   outputs=OUTPUTS if out_state.replace else ())
     saved = set(store.completed()) if out_state.resume else set()
     if args.resume and not out_state.found:
         print(f"--resume: no run in {args.out} yet, starting it", file=sys.stderr)

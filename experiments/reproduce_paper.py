@@ -20,18 +20,9 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import jax  # noqa: E402
+from auvjax import cli  # noqa: E402  (plain Python: options are checked before JAX is imported)
 
-jax.config.update("jax_enable_x64", True)
-
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from auvjax import check, closedloop, disturbances, io, metrics, plots, trajectories  # noqa: E402
-from auvjax.params import FALCON, PAPER_MPC  # noqa: E402
-
+TOOL = "reproduce_paper"
 DISTURBANCES = ("none", "random", "current", "wave")
 PLANTS = ("kinematic", "dynamic")
 # Tables 2 and 3 of the paper: (max, min, mean) in m after 5 s.
@@ -46,9 +37,9 @@ CHECK_TOL = {"float64": 1e-6, "float32": 1e-4}
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", default="results", help="output folder")
+    """Options, all checked before any work or file (one line on stderr, exit 2)."""
+    p = cli.ArgumentParser(description=__doc__.split("\n\n")[0],
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--seed", type=int, default=0, help="seed of the random disturbance realisation")
     p.add_argument("--check", choices=("all", "none"), default="all",
                    help="solve every QP again with ProxSuite and report the largest difference")
@@ -57,15 +48,22 @@ def parse_args(argv=None):
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--velocity-limit", type=float, default=2.0,
                    help="bound on |vx|, |vy|, |vz| in the state constraints (31), m/s (the paper: 2)")
+    cli.add_out_options(p, default="results")
     args = p.parse_args(argv)
-    if not args.velocity_limit > 0:
-        p.error(f"--velocity-limit must be positive, got {args.velocity_limit}")
-    if args.steps is not None and args.steps < 11:
-        p.error(f"--steps must be at least 11 (statistics start at 5 s = step 10), got {args.steps}")
+    with cli.usage_errors(p):
+        cli.int_range("--seed", args.seed, 0, 2**63 - 1)
+        cli.number("--velocity-limit", args.velocity_limit, lo=0.0, lo_open=True)
+        if args.steps is not None and not 11 <= args.steps <= cli.MAX_STEPS:
+            raise cli.UsageError(f"--steps must be an integer from 11 (statistics start at 5 s = step 10) "
+                                 f"to {cli.MAX_STEPS}, got {args.steps}")
+        args.run_options = cli.options(args)
+        args.out_state = cli.check_out(args.out, TOOL, args.run_options, cli.defaults(p), overwrite=args.overwrite)
     return args
 
 
 def mpc_config(velocity_limit):
+    from auvjax.params import PAPER_MPC
+
     X_max, X_min = list(PAPER_MPC.X_max), list(PAPER_MPC.X_min)
     for i in (6, 7, 8):
         X_max[i], X_min[i] = velocity_limit, -velocity_limit
@@ -74,6 +72,13 @@ def mpc_config(velocity_limit):
 
 def run_batch(traj_name, plant, dtype, seed, steps, velocity_limit):
     """The four disturbances of one (trajectory, plant) in one vmapped call."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from auvjax import closedloop, disturbances, trajectories
+    from auvjax.params import FALCON
+
     cfg = closedloop.SimConfig(mpc=mpc_config(velocity_limit), trajectory=trajectories.get(traj_name),
                                plant=plant, dtype=dtype, n_steps=steps)
     dists = [disturbances.parse(d) for d in DISTURBANCES]
@@ -85,6 +90,18 @@ def run_batch(traj_name, plant, dtype, seed, steps, velocity_limit):
 
 def main(argv=None):
     args = parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    import pandas as pd
+    from tqdm import tqdm
+
+    from auvjax import check, closedloop, io, metrics, plots, runstore
+
+    replaced = [*TABLES.values(), "qp_check.csv"] if args.out_state.replace else ()
+    runstore.RunStore.open(args.out, TOOL, args.run_options, outputs=replaced)
     t_start = time.time()
     jobs = [(t, p, "float64") for t in TABLES for p in PLANTS]
     if args.check == "all":
