@@ -115,3 +115,158 @@ def mc_histograms(per_seed, path: str) -> None:
     fig.tight_layout()
     io.save_figure(fig, path)
     plt.close(fig)
+
+
+def oat_curves(oat, path: str) -> None:
+    """One-at-a-time sensitivity: one panel per parameter, the mean cross-track error of the seeds
+    that kept tracking (95 % interval of the mean) against the scale factor, and the lost fraction."""
+    names = list(dict.fromkeys(oat["parameter"]))
+    ncol = min(6, len(names))
+    nrow = -(-len(names) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(2.6 * ncol, 2.1 * nrow), sharex=True, squeeze=False)
+    for ax, name in zip(axes.reshape(-1), names):
+        g = oat[oat["parameter"] == name]
+        ax.fill_between(g["scale"], g["cte_mean_ci95_low"], g["cte_mean_ci95_high"], color="tab:blue", alpha=0.25)
+        ax.plot(g["scale"], g["cte_mean_mean"], "o-", color="tab:blue", ms=2.5, lw=1)
+        ax.set_title(name, fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+        if g["lost_fraction"].max() > 0:
+            ax2 = ax.twinx()
+            ax2.plot(g["scale"], g["lost_fraction"], "s--", color="tab:red", ms=2.5, lw=0.8)
+            ax2.set_ylim(-0.05, 1.05)
+            ax2.tick_params(labelsize=6, colors="tab:red")
+    for ax in axes.reshape(-1)[len(names):]:
+        ax.set_visible(False)
+    fig.supxlabel("scale factor on the plant coefficient (controller: Table 1)", fontsize=9)
+    fig.supylabel("mean cross-track error,\ntracked seeds (m)", fontsize=9)
+    fig.suptitle("one at a time (red, right axis: fraction of seeds that lost the path)", fontsize=9)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+def tornado(tor, path: str) -> None:
+    """Tornado chart: change of the mean cross-track error (lost seeds counted at the loss threshold)
+    at the low and high ends of the grid, largest first, as ordered in ``tor``; lost fractions annotated."""
+    tor = tor.iloc[::-1]
+    y = np.arange(len(tor))
+    fig, ax = plt.subplots(figsize=(7, 0.28 * len(tor) + 1.4))
+    lo_lab = f"scale {tor['scale_low'].iloc[0]:g}" if len(tor) else "low"
+    hi_lab = f"scale {tor['scale_high'].iloc[0]:g}" if len(tor) else "high"
+    ax.barh(y - 0.2, tor["delta_low"], 0.4, color="tab:blue", alpha=0.8, label=lo_lab)
+    ax.barh(y + 0.2, tor["delta_high"], 0.4, color="tab:orange", alpha=0.8, label=hi_lab)
+    for yi, (_, r) in zip(y, tor.iterrows()):
+        lost = [f"{s}: {f:.0%} lost" for s, f in (("low", r["lost_low"]), ("high", r["lost_high"])) if f > 0]
+        if lost:
+            ax.annotate(", ".join(lost), (max(r["delta_low"], r["delta_high"], 0.0), yi), xytext=(3, 0),
+                        textcoords="offset points", va="center", fontsize=6, color="tab:red")
+    ax.axvline(0.0, color="k", lw=0.8)
+    ax.set_yticks(y, tor["parameter"], fontsize=7)
+    ax.set_xlabel("change of mean cross-track error from nominal (m; lost seeds count as the threshold)")
+    ax.grid(alpha=0.3, axis="x")
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+def sobol_bars(sob, path: str) -> None:
+    """First-order and total Sobol indices with their 95 % bootstrap intervals; a second panel for the
+    indices of the lost fraction when any seed lost the path."""
+    lost = sob["S1_lost"].notna().any()
+    fig, axes = plt.subplots(1 + lost, 1, figsize=(max(6, 0.38 * len(sob) + 2), 3.3 * (1 + lost)), squeeze=False)
+    x = np.arange(len(sob))
+    panels = [("", "log mean cross-track error")] + ([("_lost", "lost fraction")] if lost else [])
+    for ax, (suffix, what) in zip(axes[:, 0], panels):
+        ax.bar(x - 0.2, sob[f"S1{suffix}"], 0.4, yerr=sob[f"S1{suffix}_conf"], capsize=2, color="tab:blue",
+               label="first order S1")
+        ax.bar(x + 0.2, sob[f"ST{suffix}"], 0.4, yerr=sob[f"ST{suffix}_conf"], capsize=2, color="tab:orange",
+               label="total ST")
+        ax.axhline(0.0, color="k", lw=0.6)
+        ax.set_xticks(x, sob["parameter"], rotation=60, ha="right", fontsize=7)
+        ax.set_ylabel(f"Sobol index of {what}", fontsize=8)
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+def gradient_bars(grad, path: str) -> None:
+    """Normalised sensitivities d log(mean cross-track error) / d log(coefficient) at Table 1: the AD
+    gradient through the closed loop (bars) and central finite differences (markers)."""
+    x = np.arange(len(grad))
+    fig, ax = plt.subplots(figsize=(max(6, 0.38 * len(grad) + 2), 3.6))
+    ax.bar(x, grad["dlogJ_dlogp_ad"], 0.6, color="tab:blue", label="jax.jacfwd through the closed loop")
+    ax.plot(x, grad["dlogJ_dlogp_fd"], "k_", ms=12, mew=1.5, label="central finite difference")
+    ax.axhline(0.0, color="k", lw=0.6)
+    ax.set_yscale("symlog", linthresh=1e-2)
+    ax.set_xticks(x, grad["parameter"], rotation=60, ha="right", fontsize=7)
+    ax.set_ylabel("d log(error) / d log(coefficient)", fontsize=8)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+CONTROLLER_COLORS = {"paper": "tab:red", "innerloop": "tab:blue", "attitude": "tab:green"}
+
+
+def margin(df, title: str, path: str) -> None:
+    """Margin study: lost fraction against the error size, one panel per group, one line per
+    controller, the 95 % Wilson interval as a band (margin.csv columns)."""
+    groups = list(dict.fromkeys(df["group"]))
+    fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups), 3.2), sharey=True, squeeze=False)
+    for ax, g in zip(axes[0], groups):
+        for c in dict.fromkeys(df["controller"]):
+            d = df[(df["group"] == g) & (df["controller"] == c)].sort_values("error")
+            x = 100.0 * d["error"].to_numpy()
+            ax.fill_between(x, d["lost_ci95_low"], d["lost_ci95_high"], color=CONTROLLER_COLORS.get(c), alpha=0.2)
+            ax.plot(x, d["lost_fraction"], "o-", ms=3, lw=1.2, color=CONTROLLER_COLORS.get(c), label=c)
+        ax.set_xscale("symlog", linthresh=1.0)
+        ax.set_title(g, fontsize=9)
+        ax.set_xlabel("relative error bound (%)")
+        ax.set_ylim(-0.03, 1.03)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("lost fraction")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+def attitude_rates(runs: dict, title: str, path: str) -> None:
+    """One column per controller: cross-track error, roll/pitch/yaw, angular rates (with the pi/18
+    limit of eq. 31) and the MPC's angular increments u(k) (eq. 50) against time."""
+    names = list(runs)
+    fig, axes = plt.subplots(4, len(names), figsize=(4.2 * len(names), 9), sharex=True, squeeze=False)
+    labels = ("x", "y", "z")
+    for j, name in enumerate(names):
+        tr = runs[name]
+        t = tr["t"] if isinstance(tr, dict) else tr.t
+        get = (lambda f: tr[f]) if isinstance(tr, dict) else (lambda f: getattr(tr, f))
+        ax = axes[0, j]
+        ax.plot(t, get("cte"), color=CONTROLLER_COLORS.get(name, "k"))
+        ax.set_title(name)
+        ax.set_ylabel("cross-track error (m)")
+        for i, lab in enumerate(("roll", "pitch", "yaw")):
+            axes[1, j].plot(t, get("s")[:, 3 + i], label=lab)
+            axes[2, j].plot(t, get("v")[:, 3 + i], label=f"w{labels[i]}")
+            axes[3, j].plot(t, get("u")[:, 3 + i], label=f"u w{labels[i]}")
+        axes[1, j].set_ylabel("attitude (rad)")
+        axes[2, j].set_ylabel("angular rate (rad/s)")
+        for lim in (np.pi / 18, -np.pi / 18):
+            axes[2, j].axhline(lim, color="k", ls=":", lw=0.8)
+        axes[3, j].set_ylabel("MPC increment u (rad/s)")
+        axes[3, j].set_xlabel("t (s)")
+        for i in range(4):
+            axes[i, j].grid(alpha=0.3)
+        for i in (1, 2, 3):
+            axes[i, j].legend(fontsize=7, loc="upper left")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)

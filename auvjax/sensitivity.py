@@ -1,0 +1,368 @@
+"""Sensitivity of tracking to plant-coefficient errors: one-at-a-time, Sobol (SALib) and AD gradients.
+
+Every design is a matrix of scale factors, one row per design point and one column per coefficient
+of ``COEFFS`` (all perturbable Table 1 coefficients): the dynamic plant's coefficient j is Table 1's
+times ``scales[:, j]``; the controller and the dynamic inversion keep Table 1. Coefficients a design
+does not vary are scaled by exactly 1.0, so one compiled program serves every design and a point at
+1.0 is bit-identical to the Monte Carlo engine's run with zero-width errors (``param_error`` all 0).
+Each point runs over the same seeds (common random numbers: seed i's disturbance key is
+``montecarlo.seed_keys(base_key, i).disturbance`` at every point), through
+``montecarlo.run_seed_scaled`` (the engine's keys and per-seed reduction), batched like
+``montecarlo.run_batch``: ``lax.map`` over (point, seed) runs, ``vmap`` in chunks of
+``MCConfig.vector_width``, fixed padded batches so there is one compile.
+
+The output all three methods study is the tracking error over the seeds with loss of tracking
+counted, not averaged away: a seed is lost (``is_lost``) when it diverged or its cross-track error
+exceeded the loss threshold (5 m) after the 5 s start-up, and ``J = mean over seeds of c_s`` with
+``c_s`` the seed's mean cross-track error after 5 s, or the threshold if it was lost (``censored``).
+A tracked seed never exceeds the threshold, so J is bounded and moves continuously from tracking to
+loss. Sobol indices and gradients are of log J (relative changes; the error spans a decade between
+tracking and loss); the lost fraction is reported beside every value and gets its own Sobol indices.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+from SALib.analyze import sobol as salib_analyze
+from SALib.sample import sobol as salib_sample
+
+from auvjax import montecarlo
+from auvjax import params as vparams
+
+COEFFS = vparams.PERTURBABLE  # the columns of every scale matrix
+LOSS_THRESHOLD_M = 5.0  # used until montecarlo.MCConfig carries loss_threshold_m (issue 7)
+OAT_DEFAULT = (*COEFFS, "added_mass", "linear_damping", "quadratic_damping", "all")
+
+
+# --- what a design varies ---------------------------------------------------------------------
+
+def parameters(spec: str, expand_groups: bool) -> tuple[tuple[str, tuple[str, ...]], ...]:
+    """'X_dvx,damping' -> ((label, coefficients), ...).
+
+    A label is a coefficient name or a ``params.GROUPS`` name ('all': every coefficient).
+    With ``expand_groups`` (Sobol, gradients: one factor per coefficient) a group becomes its
+    coefficients; otherwise (one-at-a-time) a group is one parameter whose coefficients are
+    scaled together. 'default' is ``OAT_DEFAULT`` (the 23 coefficients and 4 groups).
+    """
+    items = [s.strip() for s in spec.split(",") if s.strip()]
+    if items == ["default"]:
+        items = list(OAT_DEFAULT)
+    if not items:
+        raise ValueError(f"--params: expected coefficient or group names, got {spec!r}")
+    out: dict[str, tuple[str, ...]] = {}
+    for name in items:
+        if name in vparams.GROUPS:
+            coeffs = vparams.GROUPS[name]
+        elif name in COEFFS:
+            coeffs = (name,)
+        else:
+            raise ValueError(f"--params: unknown coefficient or group {name!r}; groups: "
+                             f"{sorted(vparams.GROUPS)}, coefficients: {list(COEFFS)}")
+        if expand_groups:
+            out.update({c: (c,) for c in coeffs})
+        else:
+            out[name] = coeffs
+    if expand_groups:  # Table 1 order, each coefficient once
+        return tuple((c, (c,)) for c in COEFFS if c in out)
+    return tuple(out.items())
+
+
+def full_scales(coeffs, x) -> np.ndarray:
+    """(rows, len(coeffs)) scale factors of the named coefficients -> (rows, len(COEFFS)), others 1.0."""
+    x = np.asarray(x, dtype=float)
+    out = np.ones((x.shape[0], len(COEFFS)))
+    for j, c in enumerate(coeffs):
+        out[:, COEFFS.index(c)] = x[:, j]
+    return out
+
+
+def oat_design(params, grid) -> np.ndarray:
+    """One-at-a-time: for each parameter, every grid scale on all its coefficients, the rest 1.0.
+    Rows: parameter-major, (len(params) * len(grid), len(COEFFS))."""
+    rows = []
+    for _, coeffs in params:
+        for s in grid:
+            rows.append(full_scales(coeffs, np.full((1, len(coeffs)), s))[0])
+    return np.stack(rows)
+
+
+def oat_grid(half_range: float, points: int) -> np.ndarray:
+    """Scales 1 - r .. 1 + r in ``points`` equal steps; 1.0 exactly when ``points`` is odd."""
+    g = 1.0 + np.linspace(-half_range, half_range, points)
+    if points % 2:
+        g[points // 2] = 1.0
+    return g
+
+
+# --- the closed loop over (point, seed) runs ----------------------------------------------------
+
+class RunStats(NamedTuple):
+    """Per-run statistics (after 5 s), what the sensitivity outputs need."""
+
+    cte_mean: jax.Array
+    cte_max: jax.Array
+    diverged: jax.Array
+    lost: jax.Array
+    relaxed_steps: jax.Array
+    not_converged_steps: jax.Array
+
+
+def loss_threshold(cfg: montecarlo.MCConfig) -> float:
+    return float(getattr(cfg, "loss_threshold_m", LOSS_THRESHOLD_M))
+
+
+def is_lost(res: montecarlo.SeedResult, cfg: montecarlo.MCConfig) -> jax.Array:
+    """Loss of tracking: the engine's ``lost`` flag where it has one (issue 7); else diverged, or a
+    cross-track error above the threshold after the start-up (a NaN maximum counts as lost)."""
+    if hasattr(res, "lost"):
+        return res.lost
+    return res.diverged | ~(res.cte_max <= loss_threshold(cfg))
+
+
+def censored(cte_mean, lost, threshold):
+    """A seed's contribution to J: its mean cross-track error, or the threshold if it lost the path."""
+    return jnp.where(lost, threshold, cte_mean)
+
+
+def _run(cfg, dist, base_key, seed, scales) -> RunStats:
+    r = montecarlo.run_seed_scaled(cfg, dist, base_key, seed, COEFFS, scales)
+    return RunStats(r.cte_mean, r.cte_max, r.diverged, is_lost(r, cfg), r.relaxed_steps, r.not_converged_steps)
+
+
+def _run_many(cfg, dist, base_key, seeds, scales):
+    width = cfg.vector_width if cfg.vector_width > 1 else None
+    return jax.lax.map(lambda a: _run(cfg, dist, base_key, *a), (seeds, scales), batch_size=width)
+
+
+_run_many_jit = jax.jit(_run_many, static_argnames=("cfg",))
+
+
+def evaluate(cfg: montecarlo.MCConfig, dist, base_key, seeds, scales, batch_size: int | None = None,
+             on_batch: Callable[[int], None] | None = None) -> RunStats:
+    """Every row of ``scales`` (points, len(COEFFS)) over every seed: RunStats with axes (points, seeds).
+
+    Runs go in compiled batches of ``batch_size`` (default: all; the last batch padded by repeating
+    its first run, so every batch has one shape) and must be a multiple of ``cfg.vector_width``.
+    """
+    seeds = np.asarray(seeds)
+    scales = np.asarray(scales, dtype=float)
+    if scales.ndim != 2 or scales.shape[1] != len(COEFFS):
+        raise ValueError(f"scales must have shape (points, {len(COEFFS)}), got {scales.shape}")
+    n_pts, n_seeds = scales.shape[0], seeds.size
+    all_seeds = np.tile(seeds, n_pts)
+    all_scales = np.repeat(scales, n_seeds, axis=0)
+    total = all_seeds.size
+    batch_size = batch_size or total
+    if batch_size % cfg.vector_width:
+        raise ValueError(f"batch_size ({batch_size}) must be a multiple of vector_width ({cfg.vector_width})")
+    parts = []
+    for lo in range(0, total, batch_size):
+        n = min(batch_size, total - lo)
+        idx = np.concatenate([np.arange(lo, lo + n), np.full(batch_size - n, lo)])
+        res = _run_many_jit(cfg, dist, base_key, jnp.asarray(all_seeds[idx]), jnp.asarray(all_scales[idx]))
+        parts.append(jax.tree.map(lambda a: np.asarray(a)[:n], res))
+        if on_batch is not None:
+            on_batch(n)
+    return RunStats(*(np.concatenate(f).reshape(n_pts, n_seeds) for f in zip(*parts)))
+
+
+def summarise(r: RunStats, threshold: float) -> pd.DataFrame:
+    """Per point (row of RunStats (points, seeds)): statistics over the seeds.
+
+    ``cte_mean_*`` and ``cte_max_mean`` are over the seeds that kept tracking (NaN if none did);
+    ``cte_censored_mean`` is J (lost seeds counted as the threshold); ``log_J`` its log.
+    """
+    rows = []
+    for cm, cx, dv, lo in zip(r.cte_mean, r.cte_max, r.diverged, r.lost):
+        ok = ~lo
+        lo_ci, hi_ci = montecarlo.ci95_mean(cm[ok])
+        J = float(np.mean(np.where(lo, threshold, cm)))
+        rows.append(dict(n_seeds=cm.size, cte_mean_mean=float(cm[ok].mean()) if ok.any() else float("nan"),
+                         cte_mean_ci95_low=lo_ci, cte_mean_ci95_high=hi_ci,
+                         cte_max_mean=float(cx[ok].mean()) if ok.any() else float("nan"),
+                         diverged=int(dv.sum()), lost_fraction=float(lo.mean()), cte_censored_mean=J,
+                         log_J=float(np.log(J))))
+    return pd.DataFrame(rows)
+
+
+# --- one-at-a-time ------------------------------------------------------------------------------
+
+OAT_COLUMNS = ["parameter", "scale", "n_seeds", "cte_mean_mean", "cte_mean_ci95_low", "cte_mean_ci95_high",
+               "cte_max_mean", "diverged", "lost_fraction", "cte_censored_mean"]
+TORNADO_COLUMNS = ["parameter", "scale_low", "scale_high", "delta_low", "delta_high", "lost_low", "lost_high"]
+
+
+def oat_table(params, grid, r: RunStats, threshold: float) -> pd.DataFrame:
+    """oat.csv from ``evaluate`` on ``oat_design(params, grid)``."""
+    df = summarise(r, threshold)
+    df.insert(0, "scale", np.tile(np.asarray(grid, dtype=float), len(params)))
+    df.insert(0, "parameter", np.repeat([label for label, _ in params], len(grid)))
+    return df[OAT_COLUMNS]
+
+
+def tornado_table(oat: pd.DataFrame) -> pd.DataFrame:
+    """Change of J (mean cross-track error, lost seeds at the threshold) at the grid ends against the
+    nominal point (scale 1.0, which the grid must contain), with the lost fractions there; sorted by
+    the larger absolute change, largest first."""
+    rows = []
+    for name, g in oat.groupby("parameter", sort=False):
+        g = g.sort_values("scale")
+        nom = g[g.scale == 1.0]
+        if nom.empty:
+            raise ValueError("tornado_table: the oat grid must contain scale 1.0")
+        j0 = float(nom.cte_censored_mean.iloc[0])
+        lo, hi = g.iloc[0], g.iloc[-1]
+        rows.append(dict(parameter=name, scale_low=lo.scale, scale_high=hi.scale,
+                         delta_low=lo.cte_censored_mean - j0, delta_high=hi.cte_censored_mean - j0,
+                         lost_low=lo.lost_fraction, lost_high=hi.lost_fraction))
+    df = pd.DataFrame(rows, columns=TORNADO_COLUMNS)
+    order = np.argsort(-np.maximum(df.delta_low.abs(), df.delta_high.abs()).to_numpy(), kind="stable")
+    return df.iloc[order].reset_index(drop=True)
+
+
+# --- Sobol (SALib) ------------------------------------------------------------------------------
+
+SOBOL_COLUMNS = ["parameter", "S1", "S1_conf", "ST", "ST_conf", "lost_fraction",
+                 "S1_lost", "S1_lost_conf", "ST_lost", "ST_lost_conf"]
+
+
+def sobol_problem(names, bounds) -> dict:
+    """SALib problem: one factor per name, uniform on its (low, high) bounds."""
+    return {"num_vars": len(names), "names": list(names), "bounds": [list(map(float, b)) for b in bounds]}
+
+
+def sobol_sample(problem: dict, n_base: int, seed: int) -> np.ndarray:
+    """Saltelli's scheme on a scrambled Sobol' sequence (SALib), first and total order:
+    ``n_base * (D + 2)`` rows."""
+    return salib_sample.sample(problem, n_base, calc_second_order=False, scramble=True, seed=seed)
+
+
+def evaluate_sample(X: np.ndarray, evaluator: Callable[[np.ndarray], dict], rows_per_call: int | None = None,
+                    on_rows: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+    """``evaluator(X_chunk) -> {output: (rows,)}`` over the sample in chunks; outputs concatenated."""
+    rows_per_call = rows_per_call or X.shape[0]
+    parts: list[dict] = []
+    for lo in range(0, X.shape[0], rows_per_call):
+        chunk = X[lo:lo + rows_per_call]
+        parts.append({k: np.asarray(v, dtype=float) for k, v in evaluator(chunk).items()})
+        if on_rows is not None:
+            on_rows(chunk.shape[0])
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def sobol_indices(problem: dict, y: np.ndarray, seed: int, num_resamples: int = 1000) -> dict[str, np.ndarray]:
+    """SALib's first-order and total indices with 95 % bootstrap half-widths (NaN for a constant output)."""
+    d = problem["num_vars"]
+    if not np.all(np.isfinite(y)) or np.ptp(y) == 0.0:
+        nan = np.full(d, np.nan)
+        return {"S1": nan, "S1_conf": nan, "ST": nan, "ST_conf": nan}
+    si = salib_analyze.analyze(problem, np.asarray(y, dtype=float), calc_second_order=False,
+                               num_resamples=num_resamples, conf_level=0.95, seed=seed)
+    return {k: np.asarray(si[k], dtype=float) for k in ("S1", "S1_conf", "ST", "ST_conf")}
+
+
+def sobol(problem: dict, n_base: int, evaluator: Callable[[np.ndarray], dict], seed: int = 0,
+          rows_per_call: int | None = None, num_resamples: int = 1000, on_rows=None):
+    """The whole Sobol path, for the closed loop and for test functions alike: sample, evaluate, analyse.
+
+    ``evaluator`` returns at least ``{"y": ...}``; every other output it returns is analysed too.
+    Returns (sample X, outputs, {output: indices}).
+    """
+    X = sobol_sample(problem, n_base, seed)
+    out = evaluate_sample(X, evaluator, rows_per_call, on_rows)
+    return X, out, {k: sobol_indices(problem, v, seed, num_resamples) for k, v in out.items()}
+
+
+def closed_loop_evaluator(cfg, dist, base_key, seeds, coeffs, batch_size=None, on_batch=None):
+    """Sample rows (scale factors of ``coeffs``) -> {"y": log J, "lost_fraction", "cte_mean_tracked"}."""
+    threshold = loss_threshold(cfg)
+
+    def evaluator(x):
+        r = evaluate(cfg, dist, base_key, seeds, full_scales(coeffs, x), batch_size, on_batch)
+        s = summarise(r, threshold)
+        return {"y": s.log_J.to_numpy(), "lost_fraction": s.lost_fraction.to_numpy(),
+                "cte_mean_tracked": s.cte_mean_mean.to_numpy()}
+
+    return evaluator
+
+
+def sobol_table(problem: dict, indices: dict, lost_fraction: float) -> pd.DataFrame:
+    """sobol.csv: indices of log J, the sample's overall lost fraction, indices of the lost fraction."""
+    df = pd.DataFrame({"parameter": problem["names"], **indices["y"], "lost_fraction": lost_fraction})
+    lost = indices.get("lost_fraction", {k: np.full(problem["num_vars"], np.nan) for k in indices["y"]})
+    for k, v in lost.items():
+        df[k.replace("S1", "S1_lost").replace("ST", "ST_lost")] = v
+    return df[SOBOL_COLUMNS]
+
+
+# --- gradients through the closed loop ----------------------------------------------------------
+
+def _J(cfg, dist, base_key, seeds, x, idx):
+    """J at scale factors x of COEFFS[idx] (others exactly 1.0): mean over seeds of censored cte."""
+    scales = jnp.ones(len(COEFFS), x.dtype).at[jnp.asarray(idx)].set(x)
+    width = cfg.vector_width if cfg.vector_width > 1 else None
+    r = jax.lax.map(lambda seed: _run(cfg, dist, base_key, seed, scales), seeds, batch_size=width)
+    return jnp.mean(censored(r.cte_mean, r.lost, loss_threshold(cfg))), jnp.sum(r.lost)
+
+
+def _grad(cfg, dist, base_key, seeds, idx):
+    """(J, d J / d scale, lost seeds) at nominal by forward mode: one tangent per coefficient carried
+    through every step, QP iteration and polish (memory of a few forward runs; reverse mode would
+    store the whole unrolled loop)."""
+    x0 = jnp.ones(len(idx), jnp.dtype(cfg.sim.dtype))
+
+    def f(x):
+        J, n_lost = _J(cfg, dist, base_key, seeds, x, idx)
+        return J, (J, n_lost)
+
+    jac, (J, n_lost) = jax.jacfwd(f, has_aux=True)(x0)
+    return J, jac, n_lost
+
+
+_grad_jit = jax.jit(_grad, static_argnames=("cfg", "idx"))
+
+
+def grad_ad(cfg: montecarlo.MCConfig, dist, base_key, seeds, coeffs) -> tuple[float, np.ndarray, int]:
+    """J, dJ/d(scale of each coefficient) at 1.0 by ``jax.jacfwd`` through the closed loop, lost seeds.
+
+    The map differentiated is the fixed-iteration closed loop: piecewise smooth (QP clips and active
+    sets, the polish's accept test, the norm in the cross-track error); this is the derivative of the
+    piece the nominal point lies on. A lost seed contributes a constant (zero derivative).
+    """
+    idx = tuple(COEFFS.index(c) for c in coeffs)
+    J, jac, n_lost = _grad_jit(cfg, dist, base_key, jnp.asarray(np.asarray(seeds)), idx)
+    return float(J), np.asarray(jac), int(n_lost)
+
+
+def fd_design(coeffs, h: float) -> np.ndarray:
+    """Central differences: rows 1 + h e_i, then 1 - h e_i, for each coefficient (2 P rows)."""
+    eye = np.eye(len(coeffs))
+    return full_scales(coeffs, np.concatenate([1.0 + h * eye, 1.0 - h * eye]))
+
+
+def grad_fd(cfg, dist, base_key, seeds, coeffs, h: float, batch_size=None, on_batch=None):
+    """dJ/d scale by central differences (J(1 + h) - J(1 - h)) / 2h through ``evaluate`` (the same
+    engine as oat and sobol). Returns (gradient (P,), lost fraction at the 2P points)."""
+    r = evaluate(cfg, dist, base_key, seeds, fd_design(coeffs, h), batch_size, on_batch)
+    s = summarise(r, loss_threshold(cfg))
+    J = s.cte_censored_mean.to_numpy()
+    p = len(coeffs)
+    return (J[:p] - J[p:]) / (2.0 * h), s.lost_fraction.to_numpy()
+
+
+GRADIENT_COLUMNS = ["parameter", "grad_ad", "grad_fd", "rel_err", "dlogJ_dlogp_ad", "dlogJ_dlogp_fd"]
+
+
+def gradient_table(coeffs, J: float, g_ad, g_fd) -> pd.DataFrame:
+    """gradients.csv. rel_err = |ad - fd| / max(|fd|, 1e-6 J): the floor (1e-6 of the output per unit
+    relative change) keeps coefficients that do not move J from showing FD round-off as relative error."""
+    g_ad, g_fd = np.asarray(g_ad), np.asarray(g_fd)
+    rel = np.abs(g_ad - g_fd) / np.maximum(np.abs(g_fd), 1e-6 * abs(J))
+    return pd.DataFrame({"parameter": list(coeffs), "grad_ad": g_ad, "grad_fd": g_fd, "rel_err": rel,
+                         "dlogJ_dlogp_ad": g_ad / J, "dlogJ_dlogp_fd": g_fd / J})[GRADIENT_COLUMNS]
