@@ -15,6 +15,7 @@ from auvjax.trajectories import RASTER, Trajectory
 
 PLANTS = ("kinematic", "dynamic")
 INVERSIONS = ("stage", "hold")
+CONTROLLERS = ("paper", "innerloop", "attitude")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,6 +26,14 @@ class SimConfig:
     inversion (dynamic plant only): "stage" evaluates eq. (52)'s N(s, v) at the measured
     state at every RK4 stage of the period (continuous dynamic inversion, the default);
     "hold" evaluates it once at the sampling instant and holds tau over the period.
+
+    controller: "paper" is Algorithm 1 as published. The two variants (README, "Robustness
+    to model error") keep the MPC and the solver and change what happens around them:
+    "innerloop": tau(t) = M_nom (u/T + K (v_ref(t) - v(t))) + N_nom(s(t), v(t)) at every RK4
+    stage (``inversion.tau_inner``), v_ref ramping from the previous command to the new one
+    over the period, K = ``inner_gain`` (1/s); the MPC's v(k-1) is the previous command.
+    "attitude": "innerloop" plus ``mpc.AttitudeCost`` (weights ``q_att`` on roll, pitch and
+    yaw - initial heading, ``q_rate`` on the angular rates, over the horizon).
     """
 
     mpc: MPCConfig = PAPER_MPC
@@ -36,8 +45,22 @@ class SimConfig:
     n_steps: int | None = None  # None: the trajectory's duration / T
     dtype: str = "float64"
     cold_steps: int = 2  # first steps solved with qp.iters_cold (start-up transient, no useful warm start)
+    controller: str = "paper"
+    inner_gain: float = 10.0  # K, 1/s: inner velocity loop of "innerloop" and "attitude"
+    q_att: float = 1.0  # "attitude": weight on predicted roll, pitch, yaw - yaw(0), 1/rad^2
+    q_rate: float = 1.0  # "attitude": weight on predicted angular rates, s^2/rad^2
 
     def __post_init__(self):
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        # RK4's real-axis stability limit is 2.78; the inner loop's pole is -K per sub-step h
+        if not (0.0 < self.inner_gain <= 2.0 * self.substeps / self.mpc.T):
+            raise ValueError(f"inner_gain must be in (0, 2 substeps / T] = (0, {2.0 * self.substeps / self.mpc.T:g}] "
+                             f"1/s, got {self.inner_gain!r}")
+        if not (self.q_att >= 0.0 and self.q_rate >= 0.0):
+            raise ValueError(f"q_att and q_rate must be >= 0, got {self.q_att!r}, {self.q_rate!r}")
+        if self.controller != "paper" and self.inversion != "stage":
+            raise ValueError(f"controller {self.controller!r} needs inversion='stage', got {self.inversion!r}")
         if self.plant not in PLANTS:
             raise ValueError(f"plant must be one of {PLANTS}, got {self.plant!r}")
         if self.inversion not in INVERSIONS:
@@ -55,11 +78,19 @@ class SimConfig:
     def steps(self) -> int:
         return self.n_steps if self.n_steps is not None else self.trajectory.n_steps(self.mpc.T)
 
+    @property
+    def attitude_cost(self) -> mpc.AttitudeCost | None:
+        """The extra MPC cost terms (None for the paper's cost); yaw reference: the initial heading."""
+        if self.controller != "attitude":
+            return None
+        return mpc.AttitudeCost(q_att=self.q_att, q_rate=self.q_rate, yaw_ref=self.mpc.s0[5])
+
 
 class Carry(NamedTuple):
     s: jax.Array  # measured pose at the sampling instant
-    v: jax.Array  # measured body velocity = v(k-1) of the incremental state (eq. 21)
+    v: jax.Array  # measured body velocity = v(k-1) of the incremental state (eq. 21) for "paper"
     warm: qp.Warm  # last QP solution, shifted before use
+    v_cmd: jax.Array  # last command v(k-1) + u(k-1): the incremental state of the variants
 
 
 class Trace(NamedTuple):
@@ -67,7 +98,7 @@ class Trace(NamedTuple):
 
     t: jax.Array
     s: jax.Array  # (6,) pose
-    v: jax.Array  # (6,) body velocity, the MPC's v(k-1)
+    v: jax.Array  # (6,) measured body velocity
     pd: jax.Array  # (3,) desired position Y_d(kT)
     cte: jax.Array  # cross-track error, m
     u: jax.Array  # (6,) applied increment u(k) (eq. 50)
@@ -82,6 +113,7 @@ class Trace(NamedTuple):
     qp_polished: jax.Array
     qp_relaxed: jax.Array
     qp_status: jax.Array
+    v_prev: jax.Array  # (6,) the MPC's v(k-1) (eq. 21): v for "paper", the previous command otherwise
 
 
 def _cast(tree, dtype):
@@ -92,7 +124,28 @@ def initial_carry(cfg: SimConfig) -> Carry:
     dtype = jnp.dtype(cfg.dtype)
     n, m = 6 * cfg.mpc.N, mpc.n_rows(cfg.mpc)
     warm = qp.Warm(jnp.zeros(n, dtype), jnp.zeros(n, dtype), jnp.zeros(m, dtype))
-    return Carry(jnp.asarray(cfg.mpc.s0, dtype), jnp.asarray(cfg.mpc.v0, dtype), warm)
+    v0 = jnp.asarray(cfg.mpc.v0, dtype)
+    return Carry(jnp.asarray(cfg.mpc.s0, dtype), v0, warm, v0)
+
+
+def build_qp(cfg: SimConfig, s, v_prev, k) -> qp.QP:
+    """The controller's QP (49) at instant k, with the variant's extra cost terms, if any."""
+    return mpc.build_qp(cfg.mpc, cfg.trajectory, s, v_prev, k, cfg.attitude_cost)
+
+
+def _tau_fn(cfg: SimConfig, nominal_p, s, v, v_prev, u):
+    """Forces and moments at the sampling instant and as a function of the plant's (t, s, v)."""
+    vdot = u / cfg.mpc.T  # eq. (51)
+    if cfg.controller == "paper":
+        tau = inversion.tau(nominal_p, s, v, vdot)  # eq. (52)
+        if cfg.inversion == "stage":
+            return tau, lambda t, s_, v_: inversion.tau(nominal_p, s_, v_, vdot)
+        return tau, lambda t, s_, v_: tau
+
+    def fn(t, s_, v_):  # inner velocity loop, v_ref ramping from v(k-1) to v(k) over the period
+        return inversion.tau_inner(nominal_p, s_, v_, vdot, v_prev + u * (t / cfg.mpc.T), cfg.inner_gain)
+
+    return fn(jnp.zeros((), s.dtype), s, v), fn
 
 
 def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
@@ -102,8 +155,9 @@ def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
     dtype = carry.s.dtype
     t = k.astype(dtype) * c.T
     s, v = carry.s, carry.v  # line 12: measure X(k) = [s(k); v(k-1)]
+    v_prev = v if cfg.controller == "paper" else carry.v_cmd  # the variants: v(k-1) = previous command
     pd = cfg.trajectory(t)
-    qpk = mpc.build_qp(c, cfg.trajectory, s, v, k)  # lines 5-6: G, A, B, Abar, Bbar, L, l
+    qpk = build_qp(cfg, s, v_prev, k)  # lines 5-6: G, A, B, Abar, Bbar, L, l
     warm = mpc.shift(c, carry.warm)
     cold = cfg.qp._replace(iters=cfg.qp.iters_cold)
     # line 7: QP (49); the start-up QPs (no useful warm start, the input saturated) get the
@@ -111,27 +165,23 @@ def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
     sol = jax.lax.cond(k < cfg.cold_steps, lambda: qp.solve(qpk, cold, warm),
                        lambda: qp.solve(qpk, cfg.qp, warm))
     u = sol.x[:6]  # line 8, eq. (50)
-    v_cmd = v + u  # eq. (18)
-    vdot = u / c.T  # eq. (51)
-    tau = inversion.tau(nominal_p, s, v, vdot)  # line 9, eq. (52)
+    v_cmd = v_prev + u  # eq. (18)
+    tau, tau_fn = _tau_fn(cfg, nominal_p, s, v, v_prev, u)  # line 9, eq. (52) (or the inner loop)
     d = disturbances.velocity(dist, key, k, t)
     if cfg.plant == "kinematic":  # line 10
         s_next, v_next = plants.kinematic_step(s, v_cmd, d, c.T, cfg.substeps), v_cmd
+    elif cfg.controller == "paper":
+        s_next, v_next = plants.dynamic_step(plant_p, s, v, lambda s_, v_: tau_fn(None, s_, v_), d, c.T,
+                                             cfg.substeps)
     else:
-        if cfg.inversion == "stage":
-            def tau_fn(s_, v_):
-                return inversion.tau(nominal_p, s_, v_, vdot)
-        else:
-            def tau_fn(s_, v_):
-                return tau
-        s_next, v_next = plants.dynamic_step(plant_p, s, v, tau_fn, d, c.T, cfg.substeps)
+        s_next, v_next = plants.dynamic_step(plant_p, s, v, tau_fn, d, c.T, cfg.substeps, timed=True)
     out = Trace(
         t=t, s=s, v=v, pd=pd, cte=metrics.cross_track_error(s[:3], pd), u=u, v_cmd=v_cmd,
         tau=tau, d=d, qp_x=sol.x, qp_prim_res=sol.prim_res, qp_dual_res=sol.dual_res,
         qp_violation=sol.violation, qp_converged=sol.converged, qp_polished=sol.polished,
-        qp_relaxed=sol.relaxed, qp_status=sol.status,
+        qp_relaxed=sol.relaxed, qp_status=sol.status, v_prev=v_prev,
     )
-    return Carry(s_next, v_next, qp.Warm(sol.x, sol.y_box, sol.y_c)), out
+    return Carry(s_next, v_next, qp.Warm(sol.x, sol.y_box, sol.y_c), v_cmd), out
 
 
 def _simulate(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
@@ -158,8 +208,8 @@ def simulate(cfg: SimConfig = SimConfig(), plant_p: VehicleParams = FALCON,
     return _simulate_jit(cfg, plant_p, nominal_p, dist, key)
 
 
-def _qp_data(cfg: SimConfig, s, v, k):
-    return jax.vmap(lambda s_, v_, k_: mpc.build_qp(cfg.mpc, cfg.trajectory, s_, v_, k_))(s, v, k)
+def _qp_data(cfg: SimConfig, s, v_prev, k):
+    return jax.vmap(lambda s_, v_, k_: build_qp(cfg, s_, v_, k_))(s, v_prev, k)
 
 
 _qp_data_jit = jax.jit(_qp_data, static_argnames=("cfg",))
@@ -168,12 +218,13 @@ _qp_data_jit = jax.jit(_qp_data, static_argnames=("cfg",))
 def qp_data(cfg: SimConfig, trace: Trace) -> qp.QP:
     """The QPs the solver was given in a run, rebuilt from the recorded states (leading axis: step).
 
-    ``build_qp`` is a pure function of (s, v(k-1), k), so this is exactly the solver's data.
+    ``build_qp`` is a pure function of (s, v(k-1), k) and the static ``cfg`` (which selects the
+    variant's cost), so this is exactly the solver's data; v(k-1) is ``trace.v_prev``.
     """
     k = jnp.arange(trace.t.shape[0])
-    return _qp_data_jit(cfg, trace.s, trace.v, k)
+    return _qp_data_jit(cfg, trace.s, trace.v_prev, k)
 
 
-def qp_data_from_states(cfg: SimConfig, s, v) -> qp.QP:
-    """``qp_data`` from the recorded (steps, 6) poses and velocities of one run."""
-    return _qp_data_jit(cfg, jnp.asarray(s), jnp.asarray(v), jnp.arange(s.shape[0]))
+def qp_data_from_states(cfg: SimConfig, s, v_prev) -> qp.QP:
+    """``qp_data`` from the recorded (steps, 6) poses and MPC states v(k-1) (``Trace.v_prev``) of one run."""
+    return _qp_data_jit(cfg, jnp.asarray(s), jnp.asarray(v_prev), jnp.arange(s.shape[0]))

@@ -14,3 +14,12 @@ def tau(p: VehicleParams, s, v, vdot):
     ``p`` is the controller's (nominal) model, not the plant's.
     """
     return model.M_diag(p) * vdot + model.N(p, s, v)
+
+
+def tau_inner(p: VehicleParams, s, v, vdot, v_ref, K):
+    """Inner velocity loop (the ``innerloop`` and ``attitude`` variants, not the paper's):
+    tau = M (vdot + K (v_ref - v)) + N(s, v), eq. (52) plus proportional feedback of the
+    velocity error with gain K (1/s). With the nominal model the error decays as exp(-K t);
+    with a wrong model it stays O(model error / K) instead of integrating.
+    """
+    return model.M_diag(p) * (vdot + K * (v_ref - v)) + model.N(p, s, v)

@@ -39,15 +39,22 @@ class MCConfig:
     whatever the batch size, chunk or ``seed_start``; on the 2-core CPU it also measured
     fastest (0.7 s per 440-step seed against 0.9 s at width 64). Wider vectors are for
     accelerators; their per-seed results then agree to rounding (~1e-12), not bit for bit.
+
+    loss_threshold_m: a seed has *lost* the path at the first step with t >= 5 s (the start-up
+    transient of ``metrics.T_SKIP``) whose cross-track error exceeds it, or at the first step
+    outside the sane envelope (non-finite state, |pitch| near pi/2, error above 1 km).
     """
 
     sim: closedloop.SimConfig = closedloop.SimConfig()
     param_error: tuple[tuple[str, float], ...] = ()  # from parse_param_error
     vector_width: int = 1
+    loss_threshold_m: float = 5.0
 
     def __post_init__(self):
         if self.vector_width < 1:
             raise ValueError(f"vector_width must be a positive int, got {self.vector_width!r}")
+        if not self.loss_threshold_m > 0:
+            raise ValueError(f"loss_threshold_m must be positive, got {self.loss_threshold_m!r}")
 
 
 class SeedKeys(NamedTuple):
@@ -60,11 +67,15 @@ def seed_keys(base_key, seed) -> SeedKeys:
     return SeedKeys(jax.random.fold_in(k, 0), jax.random.fold_in(k, 1))
 
 
-def draw_scales(key, param_error) -> jax.Array:
-    """Independent uniform scale factors 1 + U(-e, e), one per perturbed coefficient."""
+def draw_scales(key, param_error, fractions=None) -> jax.Array:
+    """Independent uniform scale factors 1 + U(-e, e), one per perturbed coefficient.
+
+    ``fractions``: a traced (P,) array of the e's replacing ``param_error``'s (whose names stay),
+    so a sweep over error sizes compiles once; seed i then draws the same U(-1, 1) at every size.
+    """
     if not param_error:
         return jnp.zeros((0,))
-    e = jnp.asarray([frac for _, frac in param_error])
+    e = jnp.asarray([frac for _, frac in param_error]) if fractions is None else fractions
     return 1.0 + e * jax.random.uniform(key, (len(param_error),), minval=-1.0, maxval=1.0)
 
 
@@ -86,15 +97,27 @@ class SeedResult(NamedTuple):
     cte_bins: jax.Array  # (steps,) histogram bin of the cross-track error at each step
     # what the ProxSuite check needs to rebuild every QP of the run
     s: jax.Array
-    v: jax.Array
+    v: jax.Array  # the MPC's v(k-1) (``Trace.v_prev``; the measured velocity for the paper controller)
     qp_x: jax.Array
     qp_relaxed: jax.Array
+    lost: jax.Array  # bool: lost the path (``MCConfig.loss_threshold_m``; diverged seeds are lost)
+    time_to_loss: jax.Array  # s, time of the first lost step; NaN when never lost
 
 
-def run_seed(cfg: MCConfig, dist: DisturbanceParams, base_key, seed) -> SeedResult:
+def loss(tr: closedloop.Trace, threshold_m: float):
+    """(lost, time_to_loss_s) of one run: the first step with t >= ``metrics.T_SKIP`` and a
+    cross-track error above ``threshold_m``, or any step outside the sane envelope."""
+    finite = jnp.all(jnp.isfinite(tr.s), axis=-1) & jnp.isfinite(tr.cte)
+    outside = ~finite | ~(jnp.abs(tr.s[:, 4]) < ENVELOPE_PITCH) | ~(tr.cte < ENVELOPE_CTE_M)
+    bad = outside | ((tr.t >= metrics.T_SKIP) & ~(tr.cte <= threshold_m))
+    lost = jnp.any(bad)
+    return lost, jnp.where(lost, tr.t[jnp.argmax(bad)], jnp.nan)
+
+
+def run_seed(cfg: MCConfig, dist: DisturbanceParams, base_key, seed, fractions=None) -> SeedResult:
     """One seed: draw the plant's parameters, run the closed loop, reduce its series."""
-    scales = draw_scales(seed_keys(base_key, seed).params, cfg.param_error)
-    return reduce_trace(cfg, scales, _trace_seed(cfg, dist, base_key, seed))
+    scales = draw_scales(seed_keys(base_key, seed).params, cfg.param_error, fractions)
+    return reduce_trace(cfg, scales, _trace_seed(cfg, dist, base_key, seed, fractions))
 
 
 def reduce_trace(cfg: MCConfig, scales, tr: closedloop.Trace) -> SeedResult:
@@ -104,19 +127,22 @@ def reduce_trace(cfg: MCConfig, scales, tr: closedloop.Trace) -> SeedResult:
     inside = (jnp.max(jnp.where(jnp.isfinite(tr.cte), tr.cte, 0.0)) < ENVELOPE_CTE_M) & (
         jnp.max(jnp.abs(jnp.where(jnp.isfinite(tr.s[:, 4]), tr.s[:, 4], 0.0))) < ENVELOPE_PITCH)
     bins = jnp.searchsorted(jnp.asarray(HIST_EDGES[1:-1], tr.cte.dtype), tr.cte)
+    lost, time_to_loss = loss(tr, cfg.loss_threshold_m)
     return SeedResult(
         scales=scales, cte_mean=st.mean, cte_max=st.max, cte_min=st.min, cte_rms=st.rms,
         cte_final=st.final, qp_residual_max=jnp.max(jnp.maximum(tr.qp_prim_res, tr.qp_dual_res)),
         relaxed_steps=jnp.sum(tr.qp_relaxed), not_converged_steps=jnp.sum(~tr.qp_converged),
-        diverged=~(finite & inside), cte_bins=bins, s=tr.s, v=tr.v, qp_x=tr.qp_x, qp_relaxed=tr.qp_relaxed,
+        diverged=~(finite & inside), cte_bins=bins, s=tr.s, v=tr.v_prev, qp_x=tr.qp_x, qp_relaxed=tr.qp_relaxed,
+        lost=lost, time_to_loss=time_to_loss,  # lost includes diverged (same envelope)
     )
 
 
-def _run_batch(cfg: MCConfig, dist, base_key, seeds):
+def _run_batch(cfg: MCConfig, dist, base_key, seeds, fractions=None):
     """All seeds of a batch in one compiled call: ``vmap`` over chunks of ``cfg.vector_width``
-    seeds, ``lax.map`` over the chunks (the batch size must be a multiple of the width)."""
+    seeds, ``lax.map`` over the chunks (the batch size must be a multiple of the width).
+    ``fractions``: optional traced error sizes (see ``draw_scales``)."""
     width = cfg.vector_width if cfg.vector_width > 1 else None
-    return jax.lax.map(lambda i: run_seed(cfg, dist, base_key, i), seeds, batch_size=width)
+    return jax.lax.map(lambda i: run_seed(cfg, dist, base_key, i, fractions), seeds, batch_size=width)
 
 
 run_batch = jax.jit(_run_batch, static_argnames=("cfg",))
@@ -131,9 +157,9 @@ def batches(seed_start: int, n_seeds: int, batch_size: int):
         yield seeds, n
 
 
-def _trace_seed(cfg: MCConfig, dist, base_key, seed) -> closedloop.Trace:
+def _trace_seed(cfg: MCConfig, dist, base_key, seed, fractions=None) -> closedloop.Trace:
     keys = seed_keys(base_key, seed)
-    scales = draw_scales(keys.params, cfg.param_error)
+    scales = draw_scales(keys.params, cfg.param_error, fractions)
     plant = perturb(jax.tree.map(jnp.asarray, FALCON), cfg.param_error, scales)
     return closedloop._simulate(cfg.sim, plant, FALCON, dist, keys.disturbance)
 

@@ -8,10 +8,16 @@ of Bbar (eq. 29) is A^(i-j) B = [[(i - j + 1) G T], [I]] for i >= j: Bbar is a K
 sum of two constant lower-triangular Toeplitz matrices with the 12 x 6 blocks of G.
 H = 2 (Bbar' Qbar_x Bbar + Qbar_u) does not depend on the attitude (G1 orthogonal,
 Q_y isotropic): ``hessian`` computes it once, in body coordinates.
+
+``AttitudeCost`` (the ``attitude`` controller variant, not the paper's) adds stage weights
+on the predicted attitude and angular rates, rows already in Xbar (eq. 29). The rate rows
+are a constant cumulative sum, so their H term is constant; the attitude rows carry G2(s)
+(eq. 4), so with attitude weights H depends on the attitude and is built for every QP.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -72,11 +78,43 @@ def reference_horizon(cfg: MPCConfig, trajectory, k, dtype):
     return jax.vmap(trajectory)(t)
 
 
-def build_qp(cfg: MPCConfig, trajectory, s, v_prev, k) -> qp.QP:
+@dataclasses.dataclass(frozen=True)
+class AttitudeCost:
+    """Extra terms of cost (44): q_att ||phi(k+i|k) - phi_ref||^2 + q_rate ||w(k+i|k)||^2, i = 1..N.
+
+    phi_ref = (0, 0, yaw_ref): roll and pitch toward level, yaw toward a fixed heading (rad).
+    Roll and yaw references are taken at the multiple of 2 pi nearest the current angle,
+    so a vehicle that has turned by 2 pi is not unwound. Units: q_att 1/rad^2, q_rate s^2/rad^2,
+    beside Q_y = 1/m^2 on positions and Q_u = 0.1 on increments.
+    """
+
+    q_att: float = 1.0
+    q_rate: float = 1.0
+    yaw_ref: float = 0.0
+
+
+def _stage_rows(N: int, offset: int):
+    return np.concatenate([np.arange(3) + offset + 12 * i for i in range(N)])
+
+
+def _attitude_terms(cost: AttitudeCost, N: int, s, free, Bbar):
+    """(dH, df) of the AttitudeCost terms for the prediction free + Bbar U."""
+    two_pi = 2.0 * np.pi
+    ref = jnp.stack([two_pi * jnp.round(s[3] / two_pi), jnp.zeros_like(s[4]),
+                     cost.yaw_ref + two_pi * jnp.round((s[5] - cost.yaw_ref) / two_pi)])
+    att, rate = _stage_rows(N, 3), _stage_rows(N, 9)
+    Ba, Bw = Bbar[att], Bbar[rate]
+    dH = 2.0 * (cost.q_att * Ba.T @ Ba + cost.q_rate * Bw.T @ Bw)
+    df = 2.0 * (cost.q_att * Ba.T @ (free[att] - jnp.tile(ref, N)) + cost.q_rate * Bw.T @ free[rate])
+    return dH, df
+
+
+def build_qp(cfg: MPCConfig, trajectory, s, v_prev, k, attitude: AttitudeCost | None = None) -> qp.QP:
     """QP (49) at sampling instant k for X(k) = [s; v_prev]: cost (44), constraints (32)-(37).
 
     Only rows of X with a finite bound become rows of C (x and y are unbounded), ordered
     by prediction stage: C rows [stage i: z, phi_x, phi_y, phi_z, vx..wz].
+    ``attitude``: the extra cost terms of ``AttitudeCost`` (None: the paper's cost).
     """
     dtype = s.dtype
     N = cfg.N
@@ -93,8 +131,12 @@ def build_qp(cfg: MPCConfig, trajectory, s, v_prev, k) -> qp.QP:
     Xmax = jnp.asarray(np.tile(np.asarray(cfg.X_max)[list(rows)], N), dtype)
     umax = jnp.asarray(np.tile(cfg.u_max, N), dtype)
     umin = jnp.asarray(np.tile(cfg.u_min, N), dtype)
+    H = hessian(cfg, dtype)
+    if attitude is not None:
+        dH, df = _attitude_terms(attitude, N, s, free, Bbar)
+        H, f = H + dH, f + df
     return qp.QP(
-        H=hessian(cfg, dtype),
+        H=H,
         f=f,
         C=Bbar[sel],  # eqs (34)-(35)
         l=Xmin - free[sel],

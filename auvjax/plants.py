@@ -35,16 +35,37 @@ def kinematic_step(s, v_cmd, d, T, substeps: int):
     return rk4(lambda s: model.kinematics(s, v_cmd) + _drift(d), s, T, substeps)
 
 
-def dynamic_step(p, s, v, tau_fn, d, T, substeps: int):
+def rk4_t(fun, x, dt, substeps: int):
+    """RK4 for a time-varying ``fun(t, x) -> x_dot``, t from 0 (the sampling instant) to dt."""
+    h = dt / substeps
+
+    def one(x, i):
+        t = i * h
+        k1 = fun(t, x)
+        k2 = fun(t + 0.5 * h, x + 0.5 * h * k1)
+        k3 = fun(t + 0.5 * h, x + 0.5 * h * k2)
+        k4 = fun(t + h, x + h * k3)
+        return x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), None
+
+    return jax.lax.scan(one, x, jnp.arange(substeps, dtype=x.dtype))[0]
+
+
+def dynamic_step(p, s, v, tau_fn, d, T, substeps: int, timed: bool = False):
     """Dynamic plant, eqs (5) and (9): s_dot = G(s) v + [d; 0], M v_dot = tau - N(s, v).
 
     ``p`` is the plant's (possibly perturbed) model; ``tau_fn(s, v)`` gives the applied
-    forces and moments at each integration stage (constant for a zero-order hold).
+    forces and moments at each integration stage (constant for a zero-order hold);
+    with ``timed=True`` it is ``tau_fn(t, s, v)``, t in [0, T] since the sampling instant.
     """
 
     def f(x):
         s, v = x[:6], x[6:]
         return jnp.concatenate([model.kinematics(s, v) + _drift(d), model.acceleration(p, s, v, tau_fn(s, v))])
 
-    x = rk4(f, jnp.concatenate([s, v]), T, substeps)
+    def f_t(t, x):
+        s, v = x[:6], x[6:]
+        return jnp.concatenate([model.kinematics(s, v) + _drift(d), model.acceleration(p, s, v, tau_fn(t, s, v))])
+
+    x0 = jnp.concatenate([s, v])
+    x = rk4_t(f_t, x0, T, substeps) if timed else rk4(f, x0, T, substeps)
     return x[:6], x[6:]
