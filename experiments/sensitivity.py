@@ -1,0 +1,330 @@
+"""Sensitivity of tracking to errors in the plant's hydrodynamic coefficients: oat, sobol, grad.
+
+The dynamic plant uses scaled Table 1 coefficients, the controller and the dynamic inversion keep
+Table 1. Every design point runs over the same disturbance seeds (common random numbers) through
+the Monte Carlo engine. The output studied is J, the mean over seeds of the per-seed mean
+cross-track error after 5 s, where a seed that lost the path (cross-track error above
+--loss-threshold after 5 s, or diverged) counts as the threshold; the lost fraction is reported
+beside every value (README, "Sensitivity to hydrodynamic parameter errors").
+
+  oat    one parameter (coefficient or group) at a time over a grid of scales -> oat.csv,
+         oat_tornado.csv, oat_curves.png, oat_tornado.png
+  sobol  first-order and total Sobol indices of log J (SALib) -> sobol.csv, sobol_sample.csv, sobol.png
+  grad   d J / d scale by jax.jacfwd through the closed loop, against central finite differences
+         -> gradients.csv, gradients.png
+
+Each also writes <subcommand>_config.json (options, versions, timings). Examples:
+
+    python experiments/sensitivity.py oat
+    python experiments/sensitivity.py sobol
+    python experiments/sensitivity.py grad
+    python experiments/sensitivity.py oat --params X_dvx,damping --points 5 --seeds 4 --steps 40
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from auvjax import cli  # noqa: E402 (no JAX: bad options fail fast)
+
+KINEMATIC_MSG = ("--plant kinematic: the kinematic plant applies the commanded velocity directly and uses no "
+                 "hydrodynamic coefficient, so every sensitivity is zero; use --plant dynamic")
+DEFAULTS = {  # per subcommand: seeds, params
+    "oat": dict(seeds=100, params="default"),
+    "sobol": dict(seeds=16, params="all"),
+    "grad": dict(seeds=16, params="all"),
+}
+
+
+def _common(p, cmd):
+    d = DEFAULTS[cmd]
+    p.add_argument("--seeds", type=int, default=d["seeds"],
+                   help="disturbance seeds, the same at every design point (common random numbers)")
+    p.add_argument("--base-seed", type=int, default=0, help="base PRNG key; seed i uses fold_in(key(base), i)")
+    p.add_argument("--params", default=d["params"],
+                   help="comma-separated coefficients and groups (added_mass, linear_damping, quadratic_damping, "
+                        "damping, mass, buoyancy, cob, restoring, all); "
+                        + ("a group is one parameter scaled together; 'default': the 23 coefficients and the groups "
+                           "added_mass, linear_damping, quadratic_damping, all" if cmd == "oat"
+                           else "groups expand to one factor per coefficient"))
+    p.add_argument("--trajectory", default="raster", help="raster (eq. 64) or sinusoid (eq. 65)")
+    p.add_argument("--disturbance", default="random",
+                   help="none, random (61), current (62), wave (63), or a sum such as random+current")
+    p.add_argument("--plant", default="dynamic", help="dynamic (eqs 9-13); kinematic is refused (no coefficients)")
+    p.add_argument("--controller", default="paper",
+                   help="paper (Algorithm 1 as published), innerloop or attitude (closedloop.CONTROLLERS)")
+    p.add_argument("--loss-threshold", type=float, default=5.0,
+                   help="m: a seed has lost the path when its cross-track error exceeds this after 5 s")
+    p.add_argument("--dtype", default="float64", help="float64 or float32")
+    p.add_argument("--qp-iters", type=int, default=100, help="ADMM iterations per warm-started QP (static)")
+    p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole trajectory)")
+    p.add_argument("--batch-size", type=int, default=0,
+                   help="closed-loop runs per compiled call (0: " + {
+                       "oat": "all points of one parameter x all seeds", "sobol": "32 sample rows x all seeds",
+                       "grad": "all finite-difference points x all seeds"}[cmd] + ")")
+    p.add_argument("--vector-width", type=int, default=1,
+                   help="runs vmapped together inside a batch (must divide the batch); 1 was fastest on CPU")
+    p.add_argument("--out", default=os.path.join("results", "sensitivity"),
+                   help="output folder (the three subcommands write different files into it)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def build_parser():
+    f = argparse.ArgumentDefaultsHelpFormatter
+
+    def fmt(prog):
+        return f(prog, max_help_position=30)
+
+    top = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                             formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = top.add_subparsers(dest="cmd", required=True, metavar="{oat,sobol,grad}", parser_class=cli.ArgumentParser)
+    oat = sub.add_parser("oat", formatter_class=fmt, help="one at a time over a grid of scales",
+                         description="One parameter at a time: every grid scale x every seed; oat.csv, tornado.")
+    _common(oat, "oat")
+    oat.add_argument("--range", type=float, default=0.5, help="grid from 1 - RANGE to 1 + RANGE (0.5: -50..+50 %%)")
+    oat.add_argument("--points", type=int, default=11, help="grid points (odd, so that 1.0 is on the grid)")
+    sob = sub.add_parser("sobol", formatter_class=fmt, help="global Sobol indices (SALib)",
+                         description="Sobol first-order and total indices of log J with SALib (Saltelli scheme on "
+                                     "a scrambled Sobol' sequence, first and total order): N (D + 2) sample rows, "
+                                     "each run over every seed.")
+    _common(sob, "sobol")
+    sob.add_argument("--bound", type=float, default=0.3, help="uniform relative error +-BOUND on every factor")
+    sob.add_argument("--n-base", type=int, default=64,
+                     help="SALib base sample size N (a power of 2): N (D + 2) rows; 23 factors: 1600 rows")
+    sob.add_argument("--sample-seed", type=int, default=0, help="seed of the Sobol' scrambling and of the bootstrap")
+    sob.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples for the 95 %% intervals")
+    grd = sub.add_parser("grad", formatter_class=fmt, help="AD gradients through the closed loop vs finite differences",
+                         description="dJ/d(scale) at Table 1 by jax.jacfwd through the closed loop (QP included), "
+                                     "checked against central differences by the same engine as oat and sobol.")
+    _common(grd, "grad")
+    grd.add_argument("--fd-step", type=float, default=1e-6,
+                     help="relative step h of the central differences (small: stay on the nominal smooth piece)")
+    grd.add_argument("--fd-step-coarse", type=float, default=1e-2,
+                     help="a second, coarse central difference (secant over +-h) for how far the slope holds; 0: none")
+    return top
+
+
+def validate(p, a):
+    """Every check before any work or any file: one line on stderr, exit 2."""
+    with cli.usage_errors(p):
+        cli.int_range("--seeds", a.seeds, 1, cli.MAX_SEEDS)
+        cli.seed_range(0, a.seeds)
+        cli.int_range("--base-seed", a.base_seed, 0, 2**31 - 1)
+        cli.trajectory(a.trajectory)
+        cli.disturbance(a.disturbance)
+        cli.plant(a.plant)
+        if a.plant == "kinematic":
+            raise cli.UsageError(KINEMATIC_MSG)
+        cli.dtype(a.dtype)
+        cli.number("--loss-threshold", a.loss_threshold, 0.0, lo_open=True)
+        cli.int_range("--qp-iters", a.qp_iters, 1, cli.MAX_QP_ITERS)
+        if a.steps is not None:
+            cli.int_range("--steps", a.steps, 11, cli.MAX_STEPS)  # statistics start at 5 s = step 10
+        cli.int_range("--batch-size", a.batch_size, 0, cli.MAX_BATCH)
+        cli.int_range("--vector-width", a.vector_width, 1, cli.MAX_BATCH)
+        if a.batch_size and a.batch_size % a.vector_width:
+            raise cli.UsageError(f"--vector-width must divide --batch-size ({a.batch_size}), got {a.vector_width}")
+        if a.cmd == "oat":
+            cli.number("--range", a.range, 0.0, 1.0, lo_open=True)
+            if a.range >= 1.0:
+                raise cli.UsageError(f"--range must be below 1 (scales stay positive), got {a.range!r}")
+            cli.int_range("--points", a.points, 3, 1001)
+            if a.points % 2 == 0:
+                raise cli.UsageError(f"--points must be odd (the nominal scale 1.0 on the grid), got {a.points}")
+        if a.cmd == "sobol":
+            cli.number("--bound", a.bound, 0.0, 1.0, lo_open=True)
+            if a.bound >= 1.0:
+                raise cli.UsageError(f"--bound must be below 1 (scales stay positive), got {a.bound!r}")
+            cli.int_range("--n-base", a.n_base, 2, 2**20)
+            if a.n_base & (a.n_base - 1):
+                raise cli.UsageError(f"--n-base must be a power of 2 (Sobol' sequence balance), got {a.n_base}")
+            cli.int_range("--sample-seed", a.sample_seed, 0, 2**31 - 1)
+            cli.int_range("--resamples", a.resamples, 10, 100_000)
+        if a.cmd == "grad":
+            cli.number("--fd-step", a.fd_step, 0.0, 0.5, lo_open=True)
+            cli.number("--fd-step-coarse", a.fd_step_coarse, 0.0, 0.5)
+        cli.check_out(a.out, f"sensitivity {a.cmd}", cli.options(a))
+        from auvjax import closedloop, sensitivity  # JAX: only for the checks that need its tables
+
+        try:
+            prm = sensitivity.parameters(a.params, expand_groups=a.cmd != "oat")
+        except ValueError as e:
+            raise cli.UsageError(str(e)) from None
+        if a.cmd == "sobol" and len(prm) < 2:
+            raise cli.UsageError(f"--params: Sobol indices need at least 2 factors, got {a.params!r}")
+        controllers = getattr(closedloop, "CONTROLLERS", ("paper",))
+        cli.choice("--controller", a.controller, controllers)
+    return prm
+
+
+def git_commit():
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                              cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"
+
+
+class Timer:
+    """Wall time of the compiled batches: the first (with compile) apart from the rest."""
+
+    def __init__(self, bar):
+        self.bar, self.t0, self.first_s, self.first_runs, self.runs, self.last = bar, time.time(), None, 0, 0, None
+
+    def __call__(self, n):
+        now = time.time()
+        if self.first_s is None:
+            self.first_s, self.first_runs = now - self.t0, n
+        self.runs += n
+        self.last = now
+        self.bar.update(n)
+
+    def report(self):
+        rest = self.runs - self.first_runs
+        per = (self.last - self.t0 - self.first_s) / rest if rest > 0 else None
+        return dict(runs=self.runs, first_batch_s_incl_compile=self.first_s, s_per_run_after_first_batch=per)
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    prm = validate(parser, args)
+
+    import dataclasses
+    from importlib.metadata import version
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    import pandas as pd
+    from tqdm import tqdm
+
+    from auvjax import closedloop, disturbances, io, montecarlo, qp, trajectories
+    from auvjax import sensitivity as sens
+
+    sim_kw = dict(trajectory=trajectories.get(args.trajectory), plant=args.plant, dtype=args.dtype,
+                  n_steps=args.steps, qp=qp.Settings(iters=args.qp_iters))
+    if "controller" in {f.name for f in dataclasses.fields(closedloop.SimConfig)}:
+        sim_kw["controller"] = args.controller
+    mc_kw = dict(sim=closedloop.SimConfig(**sim_kw), vector_width=args.vector_width)
+    if "loss_threshold_m" in {f.name for f in dataclasses.fields(montecarlo.MCConfig)}:
+        mc_kw["loss_threshold_m"] = args.loss_threshold
+    elif args.loss_threshold != sens.LOSS_THRESHOLD_M:
+        parser.error(f"--loss-threshold: this engine has no MCConfig.loss_threshold_m; only "
+                     f"{sens.LOSS_THRESHOLD_M:g} is available, got {args.loss_threshold:g}")
+    cfg = montecarlo.MCConfig(**mc_kw)
+    threshold = sens.loss_threshold(cfg)
+    dist = disturbances.parse(args.disturbance)
+    key = jax.random.key(args.base_seed)
+    seeds = np.arange(args.seeds)
+    width = args.vector_width
+
+    def batch(runs):  # the default batch, a multiple of the vector width
+        return args.batch_size or -(-runs // width) * width
+
+    t0 = time.time()
+    bar = tqdm(unit="run", disable=args.quiet, desc=args.cmd, smoothing=0.1)
+    timer = Timer(bar)
+    out = args.out
+    extra = {}
+    os.makedirs(out, exist_ok=True)
+    if args.cmd == "oat":
+        grid = sens.oat_grid(args.range, args.points)
+        design = sens.oat_design(prm, grid)
+        bar.total = design.shape[0] * args.seeds
+        r = sens.evaluate(cfg, dist, key, seeds, design, batch(args.points * args.seeds), timer)
+        table = sens.oat_table(prm, grid, r, threshold)
+        tor = sens.tornado_table(table)
+        io.write_csv(table, os.path.join(out, "oat.csv"))
+        io.write_csv(tor, os.path.join(out, "oat_tornado.csv"))
+        extra = dict(grid=grid.tolist(), parameters={k: list(v) for k, v in prm},
+                     n_runs=int(design.shape[0] * args.seeds),
+                     top5=tor.parameter.head(5).tolist(), lost_fraction_overall=float(np.mean(r.lost)))
+        figures = [("oat_curves.png", "oat_curves", table), ("oat_tornado.png", "tornado", tor)]
+        print(tor.head(10).to_string(index=False))
+        lost_any = float(np.mean(r.lost))
+    elif args.cmd == "sobol":
+        names = [c for c, _ in prm]
+        problem = sens.sobol_problem(names, [(1.0 - args.bound, 1.0 + args.bound)] * len(names))
+        rows = args.n_base * (len(names) + 2)
+        bar.total = rows * args.seeds
+        rows_per_call = max(1, (args.batch_size or 32 * args.seeds) // args.seeds)
+        ev = sens.closed_loop_evaluator(cfg, dist, key, seeds, names, batch(rows_per_call * args.seeds), timer)
+        X, outs, idx = sens.sobol(problem, args.n_base, ev, seed=args.sample_seed, rows_per_call=rows_per_call,
+                                  num_resamples=args.resamples)
+        lost_any = float(np.mean(outs["lost_fraction"]))
+        table = sens.sobol_table(problem, idx, lost_any)
+        sample = pd.DataFrame(X, columns=[f"scale_{n}" for n in names])
+        sample["log_J"] = outs["y"]
+        sample["lost_fraction"] = outs["lost_fraction"]
+        sample["cte_mean_tracked"] = outs["cte_mean_tracked"]
+        io.write_csv(table, os.path.join(out, "sobol.csv"))
+        io.write_csv(sample, os.path.join(out, "sobol_sample.csv"))
+        extra = dict(problem=problem, n_base=args.n_base, sample_rows=rows, n_runs=rows * args.seeds,
+                     salib="SALib.sample.sobol.sample(calc_second_order=False, scramble=True) + "
+                           "SALib.analyze.sobol.analyze(calc_second_order=False, conf_level=0.95)",
+                     top5_ST=table.sort_values("ST", ascending=False).parameter.head(5).tolist())
+        figures = [("sobol.png", "sobol_bars", table)]
+        print(table.round(4).to_string(index=False))
+    else:
+        names = tuple(c for c, _ in prm)
+        steps_fd = [args.fd_step] + ([args.fd_step_coarse] if args.fd_step_coarse > 0 else [])
+        bar.total = 2 * len(names) * args.seeds * len(steps_fd)
+        if not args.quiet:
+            print(f"jax.jacfwd through the closed loop: {len(names)} tangents x {args.seeds} seeds ...",
+                  file=sys.stderr)
+        tg = time.time()
+        J, g_ad, n_lost = sens.grad_ad(cfg, dist, key, seeds, names)
+        ad_s = time.time() - tg
+        timer.t0 = time.time()  # the finite differences' batches are timed from here
+        fds = [sens.grad_fd(cfg, dist, key, seeds, names, h, batch(2 * len(names) * args.seeds), timer)
+               for h in steps_fd]
+        table = sens.gradient_table(names, J, g_ad, fds[0][0])
+        if len(fds) > 1:
+            table["grad_fd_coarse"] = fds[1][0]
+        io.write_csv(table, os.path.join(out, "gradients.csv"))
+        lost_any = n_lost / args.seeds
+        extra = dict(J_nominal_m=J, lost_seeds_nominal=n_lost, fd_step=args.fd_step,
+                     fd_step_coarse=args.fd_step_coarse or None, ad_s_incl_compile=ad_s,
+                     fd_lost_fraction_max=float(max(f[1].max() for f in fds)),
+                     top5_abs_dlogJ_dlogp=table.reindex(table.dlogJ_dlogp_ad.abs().sort_values(ascending=False)
+                                                        .index).parameter.head(5).tolist())
+        figures = [("gradients.png", "gradient_bars", table)]
+        print(f"J = {J:.6g} m at Table 1 ({n_lost} of {args.seeds} seeds lost)")
+        print(table.to_string(index=False))
+    bar.close()
+    wall = time.time() - t0
+    if not args.no_figures:
+        from auvjax import plots
+
+        for name, fn, data in figures:
+            getattr(plots, fn)(data, os.path.join(out, name))
+
+    config = dict(options=vars(args), git_commit=git_commit(), wall_s=wall, loss_threshold_m=threshold,
+                  output="J = mean over seeds of the per-seed mean cross-track error after 5 s, a lost seed "
+                         "counted as the loss threshold; sobol and grad normalised: log J",
+                  versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
+                                pandas=pd.__version__, SALib=version("SALib")),
+                  device=str(jax.devices()[0]), **timer.report(), **extra)
+    io.write_json(config, os.path.join(out, f"{args.cmd}_config.json"))
+    rep = timer.report()
+    per = rep["s_per_run_after_first_batch"]
+    print(f"\n{args.cmd}: {rep['runs']} closed-loop runs in {wall:.1f} s (first batch incl. compile "
+          f"{rep['first_batch_s_incl_compile'] or 0:.1f} s" + (f", then {per:.3f} s per run" if per else "") + ")")
+    if lost_any > 0:
+        cli.warn(f"{lost_any:.1%} of the runs lost the path (counted at {threshold:g} m in J, see lost_fraction)")
+    print(f"outputs in {out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
