@@ -9,7 +9,10 @@ Defaults (the product's robustness sweep): raster, random disturbance (61), dyna
 independent +-5 % errors on the 12 linear and quadratic damping coefficients. Added-mass
 errors of only +-1 % already make the paper's controller lose the path in some seeds (roll
 drifts, the state limits become infeasible; see the README), so the default perturbs the
-damping, where the sweep measures robustness rather than a screen of lost seeds.
+damping, where the sweep measures robustness rather than a screen of lost seeds. --controller
+innerloop or attitude (README, "Robustness to model error") survive added-mass errors; a seed is
+lost (per_seed.csv: lost, time_to_loss_s) when its cross-track error exceeds --loss-threshold after
+5 s or its state leaves the sane envelope; summary.csv excludes lost seeds and counts them.
 
     python experiments/monte_carlo.py --seeds 1000
 """
@@ -33,6 +36,7 @@ DEFAULT_PARAM_ERROR = "damping=0.05"
 SUMMARY_METRICS = ("cte_mean_m", "cte_max_m", "cte_min_m", "cte_rms_m", "cte_final_m", "qp_residual_max",
                    "qp_check_max_err", "state_limit_relaxed_steps", "qp_not_converged_steps")
 CHECK_TOL = {"float64": 1e-6, "float32": 1e-4}
+CONTROLLERS = ("paper", "innerloop", "attitude")  # closedloop.CONTROLLERS (tests keep them equal)
 
 
 def build_parser():
@@ -46,6 +50,11 @@ def build_parser():
     p.add_argument("--disturbance", default="random",
                    help="none, random (61), current (62), wave (63), or a sum such as random+current")
     p.add_argument("--plant", default="dynamic", help="kinematic or dynamic (eqs 9-13, RK4)")
+    p.add_argument("--controller", default="paper",
+                   help="paper (Algorithm 1 as published), innerloop (inner velocity loop, K = 10 1/s) or "
+                        "attitude (innerloop plus attitude and rate weights in the MPC cost)")
+    p.add_argument("--loss-threshold", type=float, default=5.0,
+                   help="m: a seed is lost when its cross-track error exceeds this after 5 s")
     p.add_argument("--param-error", default=DEFAULT_PARAM_ERROR,
                    help="relative plant-coefficient errors, uniform +-fraction, e.g. added_mass=0.2,damping=0.3; "
                         "groups: added_mass, linear_damping, quadratic_damping, damping, mass, buoyancy, cob, "
@@ -86,13 +95,16 @@ def validate(a):
     cli.trajectory(a.trajectory)
     cli.disturbance(a.disturbance)
     cli.plant(a.plant)
+    cli.choice("--controller", a.controller, CONTROLLERS)
+    cli.number("--loss-threshold", a.loss_threshold, lo=0.0, lo_open=True)
     cli.dtype(a.dtype)
     cli.count_or_all("--check", a.check)
     perr = cli.param_error(a.param_error)
     if a.out is None:
         tag = a.param_error.replace("=", "").replace(",", "-").replace(".", "p")
+        ctrl = "" if a.controller == "paper" else f"_{a.controller}"
         a.out = os.path.join("results", "monte_carlo",
-                             f"{a.trajectory}_{a.disturbance}_{a.plant}_{tag}_{a.dtype}_s{a.seeds}")
+                             f"{a.trajectory}_{a.disturbance}_{a.plant}{ctrl}_{tag}_{a.dtype}_s{a.seeds}")
     return perr
 
 
@@ -142,23 +154,31 @@ def seed_rows(b, names):
         row["state_limit_relaxed_steps"] = int(b["relaxed_steps"][i])
         row["qp_not_converged_steps"] = int(b["not_converged_steps"][i])
         row["diverged"] = div
+        row["lost"] = bool(b["lost"][i])
+        row["time_to_loss_s"] = float(b["time_to_loss"][i])  # NaN (empty) when never lost
         rows.append(row)
     return rows
 
 
 def summarize(per_seed):
-    """summary.csv: each metric over the seeds that did not diverge; the row 'diverged' counts them
-    (n = all seeds, mean = the fraction that diverged)."""
+    """summary.csv: each metric over the seeds that kept the path (lost seeds, diverged ones included,
+    are excluded and counted beside every statistic: n_lost, lost_fraction of all seeds); the rows
+    'lost' and 'diverged' count them (n = all seeds, mean = the fraction)."""
     import pandas as pd
 
     from auvjax import montecarlo
 
-    ok = per_seed[~per_seed.diverged]
+    ok = per_seed[~per_seed.lost]
+    n_lost, n_all = int(per_seed.lost.sum()), len(per_seed)
     rows = []
     for m in SUMMARY_METRICS:
         rows.append(_describe(m, ok[m].dropna().to_numpy(dtype=float), montecarlo.ci95_mean))
+    rows.append(_describe("lost", per_seed.lost.to_numpy(dtype=float), montecarlo.ci95_mean))
     rows.append(_describe("diverged", per_seed.diverged.to_numpy(dtype=float), montecarlo.ci95_mean))
-    cols = ["metric", "n", "mean", "std", "min", "p05", "p50", "p95", "max", "ci95_low", "ci95_high"]
+    for r in rows:
+        r.update(n_lost=n_lost, lost_fraction=n_lost / n_all if n_all else float("nan"))
+    cols = ["metric", "n", "mean", "std", "min", "p05", "p50", "p95", "max", "ci95_low", "ci95_high", "n_lost",
+            "lost_fraction"]
     return pd.DataFrame(rows, columns=cols)
 
 
@@ -199,8 +219,9 @@ def main(argv=None):
 
     traj, dist = trajectories.get(args.trajectory), disturbances.parse(args.disturbance)
     sim = closedloop.SimConfig(trajectory=traj, plant=args.plant, dtype=args.dtype, n_steps=args.steps,
-                               qp=qp.Settings(iters=args.qp_iters))
-    cfg = montecarlo.MCConfig(sim=sim, param_error=perr, vector_width=args.vector_width)
+                               qp=qp.Settings(iters=args.qp_iters), controller=args.controller)
+    cfg = montecarlo.MCConfig(sim=sim, param_error=perr, vector_width=args.vector_width,
+                              loss_threshold_m=args.loss_threshold)
     base_key = jax.random.key(args.base_seed)
     n_check = args.seeds if args.check == "all" else 0 if args.check == "none" else min(int(args.check), args.seeds)
     tol = CHECK_TOL[args.dtype]
@@ -236,7 +257,8 @@ def main(argv=None):
         lo = int(seeds[0])
         if lo in saved:
             b = store.load(lo)
-            if b is not None and np.array_equal(b.get("seed"), seeds[:n]) and b["hist"].shape == (sim.steps, n_bins):
+            if (b is not None and np.array_equal(b.get("seed"), seeds[:n]) and b["hist"].shape == (sim.steps, n_bins)
+                    and "lost" in b):  # batches saved before loss detection are computed again
                 done[lo] = b
                 n_loaded += 1
                 bar.update(n)
@@ -263,20 +285,21 @@ def main(argv=None):
     batches = [done[lo] for lo in sorted(done)]
     per_seed = pd.DataFrame([row for b in batches for row in seed_rows(b, names)])
     summary = summarize(per_seed)
-    ok = per_seed[~per_seed.diverged]
+    ok = per_seed[~per_seed.lost]
     hist = np.sum([b["hist"] for b in batches], axis=0)
     errs = np.concatenate([b["check_err"].reshape(-1) for b in batches])
     qp_check = dict(n_qps_checked=int(errs.size), n_seeds_checked=int(sum(b["check_seed"].size for b in batches)),
                     tolerance=tol, max_err=float(errs.max()) if errs.size else None,
                     p99_err=float(np.quantile(errs, 0.99)) if errs.size else None,
                     n_over_tolerance=int((errs > tol).sum()))
-    n_div = int(per_seed.diverged.sum())
+    n_div, n_lost = int(per_seed.diverged.sum()), int(per_seed.lost.sum())
     config = dict(options=vars(args), param_error=dict(perr), git_commit=git_commit(),
                   versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
                                 proxsuite=getattr(proxsuite, "__version__", "unknown"), pandas=pd.__version__),
                   device=str(jax.devices()[0]), wall_s=wall, first_batch_s_incl_compile=compile_s,
-                  seeds_per_s=args.seeds / wall, batches_resumed=n_loaded, n_diverged=n_div, qp_check=qp_check,
-                  ci_method="normal approximation: mean +- 1.959964 std / sqrt(n), diverged seeds excluded")
+                  seeds_per_s=args.seeds / wall, batches_resumed=n_loaded, n_diverged=n_div, n_lost=n_lost,
+                  qp_check=qp_check,
+                  ci_method="normal approximation: mean +- 1.959964 std / sqrt(n), lost seeds excluded")
 
     io.write_csv(per_seed, os.path.join(args.out, "per_seed.csv"))
     io.write_csv(summary, os.path.join(args.out, "summary.csv"))
@@ -312,13 +335,14 @@ def main(argv=None):
     first = "" if compile_s is None else f"; first batch incl. compile {compile_s:.1f} s"
     resumed = f"; {n_loaded} batches loaded from an earlier run" if n_loaded else ""
     print(f"\n{args.seeds} seeds in {wall:.1f} s ({args.seeds / wall:.2f} seeds/s{first}{resumed}); "
-          f"summary over {len(ok)} seeds, {n_div} diverged excluded")
+          f"summary over {len(ok)} seeds, {n_lost} lost ({n_div} of them diverged) excluded")
     if errs.size:
         print(f"ProxSuite check: {errs.size} QPs, max err {errs.max():.2e}, p99 {np.quantile(errs, 0.99):.2e}, "
               f"{qp_check['n_over_tolerance']} over {tol:g}")
-    if n_div:
-        cli.warn(f"{n_div} of {args.seeds} seeds diverged: their metrics are empty in per_seed.csv and the "
-                 f"summary excludes them (row 'diverged' counts them)")
+    if n_lost:
+        cli.warn(f"{n_lost} of {args.seeds} seeds lost the path (cross-track error above {args.loss_threshold:g} m "
+                 f"after 5 s, or outside the envelope; {n_div} diverged, their metrics empty in per_seed.csv): "
+                 f"the summary excludes them (columns n_lost, lost_fraction; row 'lost')")
     if per_seed.state_limit_relaxed_steps.sum():
         cli.warn(f"{int(per_seed.state_limit_relaxed_steps.sum())} QP steps relaxed state limits "
                  f"(in {int((per_seed.state_limit_relaxed_steps > 0).sum())} seeds)")

@@ -48,11 +48,15 @@ def parse_args(argv=None):
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--velocity-limit", type=float, default=2.0,
                    help="bound on |vx|, |vy|, |vz| in the state constraints (31), m/s (the paper: 2)")
+    p.add_argument("--controller", default="paper",
+                   help="paper (the published method; the tables compare it), innerloop or attitude "
+                        "(README, 'Robustness to model error')")
     cli.add_out_options(p, default="results")
     args = p.parse_args(argv)
     with cli.usage_errors(p):
         cli.int_range("--seed", args.seed, 0, 2**63 - 1)
         cli.number("--velocity-limit", args.velocity_limit, lo=0.0, lo_open=True)
+        cli.choice("--controller", args.controller, ("paper", "innerloop", "attitude"))
         if args.steps is not None and not 11 <= args.steps <= cli.MAX_STEPS:
             raise cli.UsageError(f"--steps must be an integer from 11 (statistics start at 5 s = step 10) "
                                  f"to {cli.MAX_STEPS}, got {args.steps}")
@@ -70,7 +74,7 @@ def mpc_config(velocity_limit):
     return dataclasses.replace(PAPER_MPC, X_max=tuple(X_max), X_min=tuple(X_min))
 
 
-def run_batch(traj_name, plant, dtype, seed, steps, velocity_limit):
+def run_batch(traj_name, plant, dtype, seed, steps, velocity_limit, controller="paper"):
     """The four disturbances of one (trajectory, plant) in one vmapped call."""
     import jax
     import jax.numpy as jnp
@@ -80,7 +84,7 @@ def run_batch(traj_name, plant, dtype, seed, steps, velocity_limit):
     from auvjax.params import FALCON
 
     cfg = closedloop.SimConfig(mpc=mpc_config(velocity_limit), trajectory=trajectories.get(traj_name),
-                               plant=plant, dtype=dtype, n_steps=steps)
+                               plant=plant, dtype=dtype, n_steps=steps, controller=controller)
     dists = [disturbances.parse(d) for d in DISTURBANCES]
     stacked = jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *dists)
     key = jax.random.key(seed)
@@ -109,7 +113,7 @@ def main(argv=None):
     rows, checks = {t: [] for t in TABLES}, []
     fig_dir = os.path.join(args.out, "figures")
     for traj_name, plant, dtype in tqdm(jobs, desc="runs", unit="batch"):
-        cfg, tr = run_batch(traj_name, plant, dtype, args.seed, args.steps, args.velocity_limit)
+        cfg, tr = run_batch(traj_name, plant, dtype, args.seed, args.steps, args.velocity_limit, args.controller)
         traces = {d: jax.tree.map(lambda a, i=i: a[i], tr) for i, d in enumerate(DISTURBANCES)}
         if dtype == "float64":
             for d, t in traces.items():

@@ -103,14 +103,15 @@ def test_cli_end_to_end(tmp_path):
     assert r.returncode == 0, r.stderr
     per_seed = pd.read_csv(out / "per_seed.csv")
     for col in ("seed", "cte_mean_m", "cte_max_m", "cte_min_m", "cte_rms_m", "cte_final_m", "qp_residual_max",
-                "qp_check_max_err", "state_limit_relaxed_steps", "diverged"):
+                "qp_check_max_err", "state_limit_relaxed_steps", "diverged", "lost", "time_to_loss_s"):
         assert col in per_seed.columns
+    assert not per_seed.lost.any() and per_seed.time_to_loss_s.isna().all()
     assert list(per_seed.seed) == [0, 1, 2, 3]
     assert per_seed.qp_check_max_err.notna().tolist() == [True, True, False, False]
     assert per_seed.qp_check_max_err.max() <= 1e-6
     summary = pd.read_csv(out / "summary.csv")
     assert list(summary.columns) == ["metric", "n", "mean", "std", "min", "p05", "p50", "p95", "max",
-                                     "ci95_low", "ci95_high"]
+                                     "ci95_low", "ci95_high", "n_lost", "lost_fraction"]
     row = summary.set_index("metric").loc["cte_mean_m"]
     x = per_seed.cte_mean_m.to_numpy()
     np.testing.assert_allclose([row["mean"], row["std"], row["p50"], row["max"]],

@@ -1,0 +1,318 @@
+"""Margin study: the fraction of seeds that lose the path against the size of the plant's model error.
+
+For each controller (paper: Algorithm 1 as published; innerloop: an inner velocity loop around
+the dynamic inversion; attitude: innerloop plus attitude and rate weights in the MPC cost), each
+coefficient group (all, added_mass, linear_damping, quadratic_damping, restoring) and each error
+size e, runs --seeds seeds through the Monte Carlo engine (montecarlo.run_batch). Seed i draws its
+disturbance and plant scale factors 1 + e U (U ~ U(-1, 1) per coefficient of the group) from
+fold_in(key(base), i), the same U at every e. A seed is lost when its cross-track error exceeds
+--loss-threshold after the 5 s start-up, or its state leaves the sane envelope (non-finite,
+|pitch| near pi/2). Error 0 is the nominal plant for every group: run once per controller.
+
+Outputs in --out: margin.csv (controller, group, error, n_seeds, lost_fraction and its 95 % Wilson
+score interval, median time to loss over the lost seeds, median per-seed mean cross-track error
+over the seeds that kept the path), per_seed.csv, config.json (options, versions, seconds per seed
+per controller, the ProxSuite check), margin.png; with --mechanism-only just lost_seed_attitude.png
+and mechanism.csv: one run per controller (--disturbance, seed --base-seed, --steps, default the
+whole trajectory) on a plant with every added-mass and damping coefficient x --mechanism-scale.
+
+    python experiments/robustness.py                      # the default study: 3 x (1 + 7 x 5) x 100 runs
+    python experiments/robustness.py --seeds 4 --errors 0,0.05 --groups all --steps 60   # a quick look
+    python experiments/robustness.py --mechanism-only --disturbance none   # the mechanism figure
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from auvjax import cli, params  # noqa: E402  (plain Python: validation runs before JAX is imported)
+
+TOOL = "robustness"
+CONTROLLERS = ("paper", "innerloop", "attitude")  # closedloop.CONTROLLERS (a test keeps them equal)
+GROUPS = ("all", "added_mass", "linear_damping", "quadratic_damping", "restoring")  # robustness.GROUPS
+ERRORS = "0,0.005,0.01,0.02,0.05,0.1,0.2,0.3"
+CHECK_TOL = {"float64": 1e-6, "float32": 1e-4}
+MECHANISM_PLOT_S = 60.0  # the mechanism figure shows the first minute
+OUTPUTS = ("margin.csv", "per_seed.csv", "qp_check.csv", "config.json", "margin.png")
+PER_SEED = ("seed", "lost", "time_to_loss", "cte_mean", "cte_max", "relaxed_steps", "not_converged_steps",
+            "diverged")
+
+
+def build_parser():
+    f = argparse.ArgumentDefaultsHelpFormatter
+    p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                           formatter_class=lambda prog: f(prog, max_help_position=32))
+    p.add_argument("--seeds", type=int, default=100, help="seeds per (controller, group, error) point")
+    p.add_argument("--base-seed", type=int, default=0, help="base PRNG key; seed i uses fold_in(key(base), i)")
+    p.add_argument("--errors", default=ERRORS, help="comma-separated relative error sizes e (fractions in [0, 1))")
+    p.add_argument("--groups", default=",".join(GROUPS),
+                   help="comma-separated coefficient groups (any --param-error group of monte_carlo.py); "
+                        "'all' = added mass, damping and restoring")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated controller variants")
+    p.add_argument("--loss-threshold", type=float, default=5.0,
+                   help="m: a seed is lost when its cross-track error exceeds this after 5 s")
+    p.add_argument("--inner-gain", type=float, default=10.0, help="K (1/s) of the inner velocity loop")
+    p.add_argument("--q-att", type=float, default=1.0, help="attitude variant: weight on roll, pitch, yaw error")
+    p.add_argument("--q-rate", type=float, default=1.0, help="attitude variant: weight on the angular rates")
+    p.add_argument("--trajectory", default="raster", help="raster (eq. 64) or sinusoid (eq. 65)")
+    p.add_argument("--disturbance", default="random", help="none, random (61), current (62), wave (63), or a sum")
+    p.add_argument("--plant", default="dynamic", help="kinematic or dynamic")
+    p.add_argument("--dtype", default="float64", help="float64 or float32")
+    p.add_argument("--qp-iters", type=int, default=100, help="ADMM iterations per warm-started QP")
+    p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole trajectory)")
+    p.add_argument("--batch-size", type=int, default=50, help="seeds per compiled batch")
+    p.add_argument("--check", default="1",
+                   help="ProxSuite check of every QP of those of the first K seeds of each point that kept the "
+                        "path (a lost run's QPs are flagged relaxed or not converged), 'all' or 'none'")
+    p.add_argument("--mechanism-only", action="store_true",
+                   help="only the mechanism figure and mechanism.csv: one run per controller on a plant with "
+                        "every added-mass and damping coefficient x --mechanism-scale")
+    p.add_argument("--mechanism-scale", type=float, default=1.05, help="plant scale factor of --mechanism-only")
+    cli.add_out_options(p, default=os.path.join("results", "robustness"), resume=True,
+                        help_out="output folder; finished batches are kept in <out>/batches/ until the run ends")
+    p.add_argument("--no-figures", action="store_true", help="skip margin.png")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _list(option, text, allowed=None):
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    if not items or len(set(items)) != len(items):
+        raise cli.UsageError(f"{option} must be a comma-separated list without repeats, got {text!r}")
+    if allowed is not None:
+        bad = [x for x in items if x not in allowed]
+        if bad:
+            raise cli.UsageError(f"{option}: unknown {', '.join(map(repr, bad))}; allowed: {', '.join(allowed)}")
+    return items
+
+
+def validate(a):
+    """Every check before any work or file (one line on stderr, exit 2); returns (errors, groups, controllers)."""
+    cli.int_range("--seeds", a.seeds, 1, cli.MAX_SEEDS)
+    cli.seed_range(0, a.seeds)
+    cli.int_range("--base-seed", a.base_seed, 0, 2**63 - 1)
+    errors = []
+    for x in _list("--errors", a.errors):
+        try:
+            e = float(x)
+        except ValueError:
+            raise cli.UsageError(f"--errors items must be numbers in [0, 1), got {x!r}") from None
+        if not 0.0 <= e < 1.0:
+            raise cli.UsageError(f"--errors items must be numbers in [0, 1), got {x!r}")
+        errors.append(e)
+    if len(set(errors)) != len(errors):
+        raise cli.UsageError(f"--errors must not repeat a value, got {a.errors!r}")
+    groups = _list("--groups", a.groups, tuple(params.GROUPS))
+    controllers = _list("--controllers", a.controllers, CONTROLLERS)
+    cli.number("--loss-threshold", a.loss_threshold, lo=0.0, lo_open=True)
+    cli.number("--inner-gain", a.inner_gain, lo=0.0, hi=40.0, lo_open=True)  # 2 substeps / T (RK4 stability)
+    cli.number("--q-att", a.q_att, lo=0.0)
+    cli.number("--q-rate", a.q_rate, lo=0.0)
+    cli.trajectory(a.trajectory)
+    cli.disturbance(a.disturbance)
+    cli.plant(a.plant)
+    cli.dtype(a.dtype)
+    cli.int_range("--qp-iters", a.qp_iters, 1, cli.MAX_QP_ITERS)
+    if a.steps is not None and not 11 <= a.steps <= cli.MAX_STEPS:
+        raise cli.UsageError(f"--steps must be an integer from 11 (statistics start at 5 s = step 10) "
+                             f"to {cli.MAX_STEPS}, got {a.steps}")
+    cli.int_range("--batch-size", a.batch_size, 1, cli.MAX_BATCH)
+    cli.count_or_all("--check", a.check)
+    cli.number("--mechanism-scale", a.mechanism_scale, lo=0.0, hi=10.0, lo_open=True)
+    return sorted(errors), groups, controllers
+
+
+def sim_config(a, controller):
+    from auvjax import closedloop, qp, trajectories
+
+    return closedloop.SimConfig(trajectory=trajectories.get(a.trajectory), plant=a.plant, dtype=a.dtype,
+                                n_steps=a.steps, qp=qp.Settings(iters=a.qp_iters),
+                                controller=controller, inner_gain=a.inner_gain, q_att=a.q_att, q_rate=a.q_rate)
+
+
+def mechanism(a, controllers):
+    """One run per controller on the x --mechanism-scale plant: the evidence figure and its numbers."""
+    import jax
+    import numpy as np
+    import pandas as pd
+
+    from auvjax import closedloop, disturbances, io, metrics, montecarlo, plots
+    from auvjax.params import ADDED_MASS, FALCON, LINEAR_DAMPING, QUADRATIC_DAMPING
+
+    names = ADDED_MASS + LINEAR_DAMPING + QUADRATIC_DAMPING
+    plant = FALCON._replace(**{n: a.mechanism_scale * getattr(FALCON, n) for n in names})
+    dist = disturbances.parse(a.disturbance)
+    runs, rows = {}, []
+    for c in controllers:
+        tr = closedloop.simulate(sim_config(a, c), plant, FALCON, dist, jax.random.key(a.base_seed))
+        lost, ttl = montecarlo.loss(tr, a.loss_threshold)
+        st = metrics.stats(tr.cte, tr.t)
+        tr = jax.tree.map(np.asarray, tr)
+        runs[c] = tr
+        rows.append(dict(controller=c, plant_scale=a.mechanism_scale, disturbance=a.disturbance,
+                         steps=tr.t.size, lost=bool(lost),
+                         time_to_loss_s=float(ttl), cte_mean_m=float(st.mean), cte_max_m=float(st.max),
+                         roll_abs_max_rad=float(np.abs(tr.s[:, 3]).max()),
+                         pitch_abs_max_rad=float(np.abs(tr.s[:, 4]).max()),
+                         rate_abs_max_rad_s=float(np.abs(tr.v[:, 3:]).max()),
+                         relaxed_steps=int(tr.qp_relaxed.sum())))
+    os.makedirs(a.out, exist_ok=True)
+    io.write_csv(pd.DataFrame(rows), os.path.join(a.out, "mechanism.csv"))
+    first = {c: jax.tree.map(lambda x, keep=r.t <= MECHANISM_PLOT_S: x[keep], r) for c, r in runs.items()}
+    plots.attitude_rates(first,
+                         f"{a.trajectory}, {a.plant} plant, added mass and damping x{a.mechanism_scale:g}, "
+                         f"{a.disturbance} disturbance", os.path.join(a.out, "lost_seed_attitude.png"))
+    print(pd.DataFrame(rows).round(4).to_string(index=False))
+    print(f"outputs in {a.out}/ (lost_seed_attitude.png, mechanism.csv)")
+    return 0
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    with cli.usage_errors(parser):
+        errors, groups, controllers = validate(args)
+        options = cli.options(args)
+        out_state = cli.check_out(args.out, TOOL, options, cli.defaults(parser), overwrite=args.overwrite,
+                                  resume=args.resume)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    if args.mechanism_only:
+        return mechanism(args, controllers)
+
+    import jax.numpy as jnp
+    import numpy as np
+    import pandas as pd
+    import proxsuite
+    from tqdm import tqdm
+
+    from auvjax import check, closedloop, disturbances, io, montecarlo, robustness, runstore
+
+    dist = disturbances.parse(args.disturbance)
+    base_key = jax.random.key(args.base_seed)
+    tol = CHECK_TOL[args.dtype]
+    n_check = args.seeds if args.check == "all" else 0 if args.check == "none" else min(int(args.check), args.seeds)
+    # unique runs per controller: error 0 is the same nominal plant for every group
+    points = [(g, e) for g in groups for e in errors]
+    runs = {}
+    for g, e in points:
+        runs.setdefault(tuple(robustness.fractions(g, e)), []).append((g, e))
+    batch_size = min(args.batch_size, args.seeds)
+    seed_batches = list(montecarlo.batches(0, args.seeds, batch_size))
+
+    store = runstore.RunStore.open(args.out, TOOL, options, outputs=OUTPUTS, resume=out_state.resume)
+    saved = set(store.completed()) if out_state.resume else set()
+    bar = tqdm(total=len(controllers) * len(runs) * args.seeds, unit="run", disable=args.quiet, desc="margin",
+               smoothing=0.05)
+    t0 = time.time()
+    per_seed, margin, checks, timing = [], [], [], {}
+    idx = 0  # global batch index: the RunStore key
+    for c in controllers:
+        sim = sim_config(args, c)
+        cfg = montecarlo.MCConfig(sim=sim, param_error=robustness.PARAM_ERROR, loss_threshold_m=args.loss_threshold)
+        first_s, warm_s, warm_n = None, 0.0, 0
+        for frac, members in runs.items():
+            fr = jnp.asarray(np.asarray(frac), dtype=sim.dtype)
+            parts = []
+            for seeds, n in seed_batches:
+                b = store.load(idx) if idx in saved else None
+                if b is None or not np.array_equal(b.get("seed"), seeds[:n]):
+                    tb = time.time()
+                    res = jax.tree.map(np.asarray, montecarlo.run_batch(cfg, dist, base_key, jnp.asarray(seeds), fr))
+                    dt = time.time() - tb
+                    if first_s is None:
+                        first_s = dt
+                    else:
+                        warm_s, warm_n = warm_s + dt, warm_n + n
+                    b = {k: np.asarray(getattr(res, k))[:n] for k in PER_SEED if k != "seed"}
+                    b["seed"] = np.asarray(seeds[:n], dtype=np.int64)
+                    todo = [i for i in range(n) if seeds[i] < n_check and not b["lost"][i]]
+                    errs = [check.check_many(closedloop.qp_data_from_states(sim, res.s[i], res.v[i]), res.qp_x[i],
+                                             res.qp_relaxed[i], penalty=sim.qp.penalty)["err_inf"] for i in todo]
+                    b["check_err"] = np.concatenate(errs) if errs else np.zeros(0)
+                    store.save(idx, b)
+                parts.append(b)
+                idx += 1
+                bar.update(n)
+            cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            errs = cat.pop("check_err")
+            for g, e in members:
+                margin.append(robustness.margin_row(c, g, e, cat["lost"], cat["time_to_loss"], cat["cte_mean"]))
+                checks.append(dict(controller=c, group=g, error=e, n_qps=errs.size,
+                                   max_err=float(errs.max()) if errs.size else float("nan"),
+                                   n_over_tolerance=int((errs > tol).sum()), tolerance=tol))
+                per_seed.append(pd.DataFrame(dict(controller=c, group=g, error=e, **cat)))
+        timing[c] = dict(first_batch_s_incl_compile=first_s,
+                         seconds_per_seed=warm_s / warm_n if warm_n else None, seeds_timed=warm_n)
+    bar.close()
+    wall = time.time() - t0
+
+    rank = {**{c: i for i, c in enumerate(controllers)}, **{g: i for i, g in enumerate(groups)}}
+    margin = sorted(margin, key=lambda r: (rank[r["controller"]], rank[r["group"]], r["error"]))
+    margin = pd.DataFrame(margin, columns=list(robustness.MARGIN_COLUMNS))
+    seeds = pd.concat(per_seed, ignore_index=True).rename(columns={
+        "time_to_loss": "time_to_loss_s", "cte_mean": "cte_mean_m", "cte_max": "cte_max_m",
+        "relaxed_steps": "state_limit_relaxed_steps", "not_converged_steps": "qp_not_converged_steps"})
+    seeds = seeds[["controller", "group", "error", "seed", "lost", "time_to_loss_s", "cte_mean_m", "cte_max_m",
+                   "state_limit_relaxed_steps", "qp_not_converged_steps", "diverged"]]
+    checks = pd.DataFrame(checks)
+    n_qps = int(checks.n_qps.sum()) if len(checks) else 0
+    config = dict(
+        options=options, git_commit=cli_git_commit(), wall_s=wall, timing=timing,
+        n_runs=len(controllers) * len(runs) * args.seeds,
+        interval="Wilson score interval, 95 % (z = 1.959964), of the lost fraction k / n",
+        loss=f"cross-track error > {args.loss_threshold} m at any step with t >= 5 s, or state outside the envelope "
+             f"(non-finite, |pitch| >= pi/2 - 1e-3, error >= 1 km)",
+        error_zero="error 0 (nominal plant) is run once per controller and reported for every group",
+        groups={g: list(params.GROUPS[g]) for g in groups},
+        qp_check=dict(n_qps=n_qps, max_err=float(checks.max_err.max()) if n_qps else None,
+                      n_over_tolerance=int(checks.n_over_tolerance.sum()) if len(checks) else 0, tolerance=tol),
+        versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
+                      proxsuite=getattr(proxsuite, "__version__", "unknown"), pandas=pd.__version__),
+        device=str(jax.devices()[0]))
+    io.write_csv(margin, os.path.join(args.out, "margin.csv"))
+    io.write_csv(seeds, os.path.join(args.out, "per_seed.csv"))
+    io.write_csv(checks, os.path.join(args.out, "qp_check.csv"))
+    io.write_json(config, os.path.join(args.out, "config.json"))
+    if not args.no_figures:
+        from auvjax import plots
+
+        plots.margin(margin, f"{args.trajectory}, {args.disturbance} disturbance, {args.plant} plant, "
+                             f"{args.seeds} seeds per point", os.path.join(args.out, "margin.png"))
+    store.finish()
+
+    pd.set_option("display.width", 160)
+    print(margin.round(4).to_string(index=False))
+    for c, tm in timing.items():
+        if tm["seconds_per_seed"] is not None:
+            print(f"{c}: {tm['seconds_per_seed']:.3f} s per seed (first batch incl. compile "
+                  f"{tm['first_batch_s_incl_compile']:.1f} s)")
+    print(f"\n{config['n_runs']} runs in {wall:.1f} s; ProxSuite check: {n_qps} QPs"
+          + (f", max err {config['qp_check']['max_err']:.2e}, {config['qp_check']['n_over_tolerance']} over {tol:g}"
+             if n_qps else ""))
+    if config["qp_check"]["n_over_tolerance"]:
+        cli.warn(f"{config['qp_check']['n_over_tolerance']} QPs differ from ProxSuite by more than {tol:g} "
+                 f"(qp_check.csv)")
+    print(f"outputs in {args.out}/")
+    return 0
+
+
+def cli_git_commit():
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                              cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,166 @@
+"""Loss-of-tracking detection, the margin study's intervals and grids, and experiments/robustness.py end to end."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from auvjax import closedloop, montecarlo, params, robustness
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "experiments", "robustness.py")
+
+
+class _Tr:
+    """The fields of a closedloop.Trace that ``montecarlo.loss`` reads."""
+
+    def __init__(self, t, s, cte):
+        self.t, self.s, self.cte = jnp.asarray(t), jnp.asarray(s), jnp.asarray(cte)
+
+
+def _planted(n=100, T=0.5):
+    t = np.arange(n) * T
+    return t, np.zeros((n, 6)), np.full(n, 0.3)
+
+
+def test_loss_detection_on_planted_divergences():
+    t, s, cte = _planted()
+    lost, ttl = montecarlo.loss(_Tr(t, s, cte), 5.0)
+    assert not bool(lost) and np.isnan(float(ttl))
+    cte1 = cte.copy()
+    cte1[:10] = 6.3  # the start-up transient (t < 5 s) does not count
+    assert not bool(montecarlo.loss(_Tr(t, s, cte1), 5.0)[0])
+    cte2 = cte.copy()
+    cte2[40:] = 5.01  # passes the threshold at t = 20 s
+    lost, ttl = montecarlo.loss(_Tr(t, s, cte2), 5.0)
+    assert bool(lost) and float(ttl) == 20.0
+    assert not bool(montecarlo.loss(_Tr(t, s, cte2), 6.0)[0])  # the threshold is an option
+    s3 = s.copy()
+    s3[30:, 4] = 0.5 * np.pi  # pitch at the singularity at t = 15 s (sane envelope)
+    assert float(montecarlo.loss(_Tr(t, s3, cte), 5.0)[1]) == 15.0
+    s4 = s.copy()
+    s4[4, 0] = np.nan  # non-finite at t = 2 s, inside the start-up: still lost
+    cte4 = cte.copy()
+    cte4[4] = np.nan
+    assert float(montecarlo.loss(_Tr(t, s4, cte4), 5.0)[1]) == 2.0
+
+
+def _per_seed(lost, cte_mean):
+    n = len(lost)
+    lost = np.asarray(lost, bool)
+    return pd.DataFrame(dict(seed=np.arange(n), cte_mean_m=cte_mean, cte_max_m=np.asarray(cte_mean) * 3,
+                             cte_min_m=0.0, cte_rms_m=cte_mean, cte_final_m=cte_mean, qp_residual_max=1e-9,
+                             qp_check_max_err=np.nan, state_limit_relaxed_steps=0, qp_not_converged_steps=0,
+                             diverged=False, lost=lost, time_to_loss_s=np.where(lost, 12.0, np.nan)))
+
+
+def test_summary_excludes_lost_seeds_and_counts_them():
+    """experiments/monte_carlo.py summary: statistics over the seeds that kept the path, the lost
+    ones counted beside every statistic (n_lost, lost_fraction) and in the row 'lost'."""
+    sys.path.insert(0, os.path.join(ROOT, "experiments"))
+    import monte_carlo
+
+    cte = np.array([0.4, 0.5, 30.0, 0.6, 45.0])
+    summ = monte_carlo.summarize(_per_seed([False, False, True, False, True], cte)).set_index("metric")
+    row = summ.loc["cte_mean_m"]
+    assert row["n"] == 3
+    np.testing.assert_allclose(row["mean"], 0.5)
+    assert row["n_lost"] == 2 and row["lost_fraction"] == pytest.approx(0.4)
+    assert summ.loc["lost", "n"] == 5 and summ.loc["lost", "mean"] == pytest.approx(0.4)
+
+
+@pytest.mark.parametrize("k, n", [(0, 100), (1, 100), (37, 100), (99, 100), (100, 100), (3, 7), (0, 1), (1, 1)])
+def test_wilson_interval_equals_scipy(k, n):
+    ref = stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    np.testing.assert_allclose(robustness.wilson_interval(k, n), (ref.low, ref.high), rtol=1e-12, atol=1e-15)
+
+
+def test_margin_row_and_fractions():
+    lost = np.array([True, False, True, False, False])
+    row = robustness.margin_row("paper", "all", 0.05, lost, [10.0, np.nan, 14.0, np.nan, np.nan],
+                                [20.0, 0.4, 30.0, 0.5, 0.6])
+    assert list(row) == list(robustness.MARGIN_COLUMNS)
+    assert row["lost_fraction"] == 0.4 and row["time_to_loss_median_s"] == 12.0 and row["cte_mean_median_m"] == 0.5
+    ref = stats.binomtest(2, 5).proportion_ci(method="wilson")
+    np.testing.assert_allclose([row["lost_ci95_low"], row["lost_ci95_high"]], [ref.low, ref.high], rtol=1e-12)
+    f = robustness.fractions("added_mass", 0.1)
+    assert f.shape == (len(params.PERTURBABLE),)
+    assert {n for n, x in zip(params.PERTURBABLE, f) if x == 0.1} == set(params.ADDED_MASS)
+    assert np.all(robustness.fractions("all", 0.0) == 0.0)
+    with pytest.raises(ValueError, match="group must be one of"):
+        robustness.fractions("fins", 0.1)
+
+
+def test_cli_names_match_the_package():
+    sys.path.insert(0, os.path.join(ROOT, "experiments"))
+    import monte_carlo
+    import robustness as script
+
+    assert script.CONTROLLERS == closedloop.CONTROLLERS == monte_carlo.CONTROLLERS
+    assert script.GROUPS == robustness.GROUPS
+    assert tuple(float(x) for x in script.ERRORS.split(",")) == robustness.ERRORS
+
+
+def test_cli_tiny_margin_run_end_to_end(tmp_path):
+    """One controller (the attitude variant: attitude-dependent H), two groups, errors 0 and 20 %, 3 seeds,
+    24 steps (one compile): the CSV columns of the issue, intervals equal scipy's for the same counts,
+    per-seed rows agree with margin.csv, error 0 run once and shared, QPs checked against ProxSuite."""
+    out = tmp_path / "rob"
+    r = subprocess.run([sys.executable, SCRIPT, "--seeds", "3", "--errors", "0.2,0", "--groups", "added_mass,all",
+                        "--controllers", "attitude", "--steps", "24", "--batch-size", "2", "--check", "1",
+                        "--quiet", "--out", str(out)],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    m = pd.read_csv(out / "margin.csv")
+    assert list(m.columns) == ["controller", "group", "error", "n_seeds", "lost_fraction", "lost_ci95_low",
+                               "lost_ci95_high", "time_to_loss_median_s", "cte_mean_median_m"]
+    assert list(zip(m.group, m.error)) == [("added_mass", 0.0), ("added_mass", 0.2), ("all", 0.0), ("all", 0.2)]
+    seeds = pd.read_csv(out / "per_seed.csv")
+    for _, row in m.iterrows():
+        d = seeds[(seeds.group == row.group) & (seeds.error == row.error)]
+        k = int(d.lost.sum())
+        assert row.n_seeds == 3 == len(d) and row.lost_fraction == k / 3
+        ref = stats.binomtest(k, 3).proportion_ci(method="wilson")
+        np.testing.assert_allclose([row.lost_ci95_low, row.lost_ci95_high], [ref.low, ref.high], rtol=1e-12)
+        kept = d.cte_mean_m[~d.lost]
+        assert np.isclose(row.cte_mean_median_m, kept.median()) if len(kept) else np.isnan(row.cte_mean_median_m)
+    nominal = seeds[seeds.error == 0.0]
+    np.testing.assert_array_equal(nominal[nominal.group == "all"].cte_mean_m, nominal[nominal.group == "added_mass"]
+                                  .cte_mean_m)
+    assert not nominal.lost.any()
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["n_runs"] == 3 * 3  # error 0 once, 20 % for each group
+    qpc = pd.read_csv(out / "qp_check.csv")
+    assert (qpc.n_qps == 24).all() and qpc.max_err.max() <= 1e-6  # seed 0 kept the path at every point
+    assert "Wilson" in cfg["interval"]
+    assert "Wilson" in cfg["interval"]
+    assert (out / "margin.png").exists() and not (out / "batches").exists()
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--errors", "0,1.5"], "--errors"),
+    (["--groups", "fins"], "--groups"),
+    (["--controllers", "pid"], "--controllers"),
+    (["--loss-threshold", "0"], "--loss-threshold"),
+    (["--seeds", "0"], "--seeds"),
+])
+def test_cli_bad_input_one_line_exit_2(tmp_path, args, needle):
+    out = tmp_path / "never"
+    r = subprocess.run([sys.executable, SCRIPT, *args, "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert needle in r.stderr.strip().splitlines()[-1] and len(r.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("script", ["monte_carlo.py", "reproduce_paper.py"])
+def test_controller_option_of_the_other_clis(tmp_path, script):
+    out = tmp_path / "never"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", script), "--controller", "pid",
+                        "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--controller" in r.stderr and not out.exists()
