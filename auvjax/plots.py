@@ -238,11 +238,14 @@ def margin(df, title: str, path: str) -> None:
     plt.close(fig)
 
 
-def attitude_rates(runs: dict, title: str, path: str) -> None:
+def attitude_rates(runs: dict, title: str, path: str, residual: dict | None = None) -> None:
     """One column per controller: cross-track error, roll/pitch/yaw, angular rates (with the pi/18
-    limit of eq. 31) and the MPC's angular increments u(k) (eq. 50) against time."""
+    limit of eq. 31), the MPC's angular increments u(k) (eq. 50) and, if given, ``residual[name]``
+    (steps, 3): the moment error of the inversion's N(s, v) (eq. 59) at the measured state."""
     names = list(runs)
-    fig, axes = plt.subplots(4, len(names), figsize=(4.2 * len(names), 9), sharex=True, squeeze=False)
+    rows = 4 if residual is None else 5
+    fig, axes = plt.subplots(rows, len(names), figsize=(4.2 * len(names), 2.2 * rows + 0.6), sharex=True,
+                             squeeze=False)
     labels = ("x", "y", "z")
     for j, name in enumerate(names):
         tr = runs[name]
@@ -261,10 +264,14 @@ def attitude_rates(runs: dict, title: str, path: str) -> None:
         for lim in (np.pi / 18, -np.pi / 18):
             axes[2, j].axhline(lim, color="k", ls=":", lw=0.8)
         axes[3, j].set_ylabel("MPC increment u (rad/s)")
-        axes[3, j].set_xlabel("t (s)")
-        for i in range(4):
+        if residual is not None:
+            for i, lab in enumerate(("K", "M", "N")):
+                axes[4, j].plot(t, residual[name][:, i], label=f"{lab}: N_nom - N_plant")
+            axes[4, j].set_ylabel("inversion moment error (N m)")
+        axes[rows - 1, j].set_xlabel("t (s)")
+        for i in range(rows):
             axes[i, j].grid(alpha=0.3)
-        for i in (1, 2, 3):
+        for i in range(1, rows):
             axes[i, j].legend(fontsize=7, loc="upper left")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()

@@ -38,7 +38,7 @@ CONTROLLERS = ("paper", "innerloop", "attitude")  # closedloop.CONTROLLERS (a te
 GROUPS = ("all", "added_mass", "linear_damping", "quadratic_damping", "restoring")  # robustness.GROUPS
 ERRORS = "0,0.005,0.01,0.02,0.05,0.1,0.2,0.3"
 CHECK_TOL = {"float64": 1e-6, "float32": 1e-4}
-MECHANISM_PLOT_S = 60.0  # the mechanism figure shows the first minute
+MECHANISM_PLOT_S = 30.0  # the mechanism figure shows the first 30 s
 OUTPUTS = ("margin.csv", "per_seed.csv", "qp_check.csv", "config.json", "margin.png")
 PER_SEED = ("seed", "lost", "time_to_loss", "cte_mean", "cte_max", "relaxed_steps", "not_converged_steps",
             "diverged")
@@ -142,17 +142,19 @@ def mechanism(a, controllers):
     import numpy as np
     import pandas as pd
 
-    from auvjax import closedloop, disturbances, io, metrics, montecarlo, plots
+    from auvjax import closedloop, disturbances, io, metrics, model, montecarlo, plots
     from auvjax.params import ADDED_MASS, FALCON, LINEAR_DAMPING, QUADRATIC_DAMPING
 
     names = ADDED_MASS + LINEAR_DAMPING + QUADRATIC_DAMPING
     plant = FALCON._replace(**{n: a.mechanism_scale * getattr(FALCON, n) for n in names})
     dist = disturbances.parse(a.disturbance)
-    runs, rows = {}, []
+    runs, rows, residual = {}, [], {}
+    n_err = jax.jit(jax.vmap(lambda s, v: (model.N(FALCON, s, v) - model.N(plant, s, v))[3:]))
     for c in controllers:
         tr = closedloop.simulate(sim_config(a, c), plant, FALCON, dist, jax.random.key(a.base_seed))
         lost, ttl = montecarlo.loss(tr, a.loss_threshold)
         st = metrics.stats(tr.cte, tr.t)
+        residual[c] = np.asarray(n_err(tr.s, tr.v))
         tr = jax.tree.map(np.asarray, tr)
         runs[c] = tr
         rows.append(dict(controller=c, plant_scale=a.mechanism_scale, disturbance=a.disturbance,
@@ -161,13 +163,17 @@ def mechanism(a, controllers):
                          roll_abs_max_rad=float(np.abs(tr.s[:, 3]).max()),
                          pitch_abs_max_rad=float(np.abs(tr.s[:, 4]).max()),
                          rate_abs_max_rad_s=float(np.abs(tr.v[:, 3:]).max()),
+                         tau_force_abs_max_n=float(np.abs(tr.tau[:, :3]).max()),
+                         tau_moment_abs_max_nm=float(np.abs(tr.tau[:, 3:]).max()),
                          relaxed_steps=int(tr.qp_relaxed.sum())))
     os.makedirs(a.out, exist_ok=True)
     io.write_csv(pd.DataFrame(rows), os.path.join(a.out, "mechanism.csv"))
-    first = {c: jax.tree.map(lambda x, keep=r.t <= MECHANISM_PLOT_S: x[keep], r) for c, r in runs.items()}
-    plots.attitude_rates(first,
-                         f"{a.trajectory}, {a.plant} plant, added mass and damping x{a.mechanism_scale:g}, "
-                         f"{a.disturbance} disturbance", os.path.join(a.out, "lost_seed_attitude.png"))
+    keep = {c: r.t <= MECHANISM_PLOT_S for c, r in runs.items()}
+    first = {c: jax.tree.map(lambda x, k=keep[c]: x[k], r) for c, r in runs.items()}
+    dname = "no" if a.disturbance == "none" else a.disturbance
+    plots.attitude_rates(first, f"{a.trajectory}, {a.plant} plant, added mass and damping x{a.mechanism_scale:g}, "
+                                f"{dname} disturbance", os.path.join(a.out, "lost_seed_attitude.png"),
+                         residual={c: residual[c][keep[c]] for c in runs})
     print(pd.DataFrame(rows).round(4).to_string(index=False))
     print(f"outputs in {a.out}/ (lost_seed_attitude.png, mechanism.csv)")
     return 0
