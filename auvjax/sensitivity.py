@@ -268,19 +268,21 @@ def sobol_indices(problem: dict, y: np.ndarray, seed: int, num_resamples: int = 
 
 
 def sobol(problem: dict, n_base: int, evaluator: Callable[[np.ndarray], dict], seed: int = 0,
-          rows_per_call: int | None = None, num_resamples: int = 1000, on_rows=None):
+          rows_per_call: int | None = None, num_resamples: int = 1000, on_rows=None, analyse=None):
     """The whole Sobol path, for the closed loop and for test functions alike: sample, evaluate, analyse.
 
-    ``evaluator`` returns at least ``{"y": ...}``; every other output it returns is analysed too.
-    Returns (sample X, outputs, {output: indices}).
+    ``evaluator`` returns at least ``{"y": ...}``; the outputs named in ``analyse`` (default: all)
+    get indices. Returns (sample X, outputs, {output: indices}).
     """
     X = sobol_sample(problem, n_base, seed)
     out = evaluate_sample(X, evaluator, rows_per_call, on_rows)
-    return X, out, {k: sobol_indices(problem, v, seed, num_resamples) for k, v in out.items()}
+    names = list(out) if analyse is None else list(analyse)
+    return X, out, {k: sobol_indices(problem, out[k], seed, num_resamples) for k in names}
 
 
 def closed_loop_evaluator(cfg, dist, base_key, seeds, coeffs, batch_size=None, on_batch=None):
-    """Sample rows (scale factors of ``coeffs``) -> {"y": log J, "lost_fraction", "cte_mean_tracked"}."""
+    """Sample rows (scale factors of ``coeffs``) -> {"y": log J, "lost_fraction", "cte_mean_tracked"}
+    (the last, the mean over the seeds that kept tracking, is for reading, not for indices)."""
     threshold = loss_threshold(cfg)
 
     def evaluator(x):

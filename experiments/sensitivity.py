@@ -260,7 +260,7 @@ def main(argv=None):
         rows_per_call = max(1, (args.batch_size or 32 * args.seeds) // args.seeds)
         ev = sens.closed_loop_evaluator(cfg, dist, key, seeds, names, batch(rows_per_call * args.seeds), timer)
         X, outs, idx = sens.sobol(problem, args.n_base, ev, seed=args.sample_seed, rows_per_call=rows_per_call,
-                                  num_resamples=args.resamples)
+                                  num_resamples=args.resamples, analyse=("y", "lost_fraction"))
         lost_any = float(np.mean(outs["lost_fraction"]))
         table = sens.sobol_table(problem, idx, lost_any)
         sample = pd.DataFrame(X, columns=[f"scale_{n}" for n in names])
