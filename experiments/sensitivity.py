@@ -38,7 +38,7 @@ KINEMATIC_MSG = ("--plant kinematic: the kinematic plant applies the commanded v
                  "hydrodynamic coefficient, so every sensitivity is zero; use --plant dynamic")
 DEFAULTS = {  # per subcommand: seeds, params
     "oat": dict(seeds=100, params="default"),
-    "sobol": dict(seeds=16, params="all"),
+    "sobol": dict(seeds=16, params="damping"),  # README: why not all 23 with the paper controller
     "grad": dict(seeds=16, params="all"),
 }
 
@@ -97,8 +97,8 @@ def build_parser():
                                      "each run over every seed.")
     _common(sob, "sobol")
     sob.add_argument("--bound", type=float, default=0.3, help="uniform relative error +-BOUND on every factor")
-    sob.add_argument("--n-base", type=int, default=64,
-                     help="SALib base sample size N (a power of 2): N (D + 2) rows; 23 factors: 1600 rows")
+    sob.add_argument("--n-base", type=int, default=128,
+                     help="SALib base sample size N (a power of 2): N (D + 2) rows; 12 factors: 1792 rows")
     sob.add_argument("--sample-seed", type=int, default=0, help="seed of the Sobol' scrambling and of the bootstrap")
     sob.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples for the 95 %% intervals")
     grd = sub.add_parser("grad", formatter_class=fmt, help="AD gradients through the closed loop vs finite differences",
@@ -320,6 +320,9 @@ def main(argv=None):
     per = rep["s_per_run_after_first_batch"]
     print(f"\n{args.cmd}: {rep['runs']} closed-loop runs in {wall:.1f} s (first batch incl. compile "
           f"{rep['first_batch_s_incl_compile'] or 0:.1f} s" + (f", then {per:.3f} s per run" if per else "") + ")")
+    if args.cmd == "sobol" and lost_any > 0.9:
+        cli.warn("most runs of the sample lost the path: log J is nearly constant and its indices describe loss, "
+                 "not tracking; try a smaller --bound, fewer --params or another --controller")
     if lost_any > 0:
         cli.warn(f"{lost_any:.1%} of the runs lost the path (counted at {threshold:g} m in J, see lost_fraction)")
     print(f"outputs in {out}/")
