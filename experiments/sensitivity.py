@@ -94,7 +94,9 @@ def build_parser():
     sob = sub.add_parser("sobol", formatter_class=fmt, help="global Sobol indices (SALib)",
                          description="Sobol first-order and total indices of log J with SALib (Saltelli scheme on "
                                      "a scrambled Sobol' sequence, first and total order): N (D + 2) sample rows, "
-                                     "each run over every seed.")
+                                     "each run over every seed. Default factors: the 12 damping coefficients (with the "
+                                     "paper's controller +-30 % added-mass or restoring errors lose the path in "
+                                     "nearly every run; README).")
     _common(sob, "sobol")
     sob.add_argument("--bound", type=float, default=0.3, help="uniform relative error +-BOUND on every factor")
     sob.add_argument("--n-base", type=int, default=128,
