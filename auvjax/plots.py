@@ -162,6 +162,8 @@ def tornado(tor, path: str) -> None:
             ax.annotate(", ".join(lost), (max(r["delta_low"], r["delta_high"], 0.0), yi), xytext=(3, 0),
                         textcoords="offset points", va="center", fontsize=6, color="tab:red")
     ax.axvline(0.0, color="k", lw=0.8)
+    if (tor[["lost_low", "lost_high"]].to_numpy() > 0).any():
+        ax.margins(x=0.3)  # room for the annotations
     ax.set_yticks(y, tor["parameter"], fontsize=7)
     ax.set_xlabel("change of mean cross-track error from nominal (m; lost seeds count as the threshold)")
     ax.grid(alpha=0.3, axis="x")
