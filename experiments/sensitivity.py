@@ -68,7 +68,7 @@ def _common(p, cmd):
     p.add_argument("--batch-size", type=int, default=0,
                    help="closed-loop runs per compiled call (0: " + {
                        "oat": "all points of one parameter x all seeds", "sobol": "32 sample rows x all seeds",
-                       "grad": "all finite-difference points x all seeds"}[cmd] + ")")
+                       "grad": "all finite-difference points of one seed"}[cmd] + ")")
     p.add_argument("--vector-width", type=int, default=1,
                    help="runs vmapped together inside a batch (must divide the batch); 1 was fastest on CPU")
     p.add_argument("--out", default=os.path.join("results", "sensitivity"),
@@ -288,7 +288,7 @@ def main(argv=None):
         J, g_ad, n_lost = sens.grad_ad(cfg, dist, key, seeds, names)
         ad_s = time.time() - tg
         timer.t0 = time.time()  # the finite differences' batches are timed from here
-        fds = [sens.grad_fd(cfg, dist, key, seeds, names, h, batch(2 * len(names) * args.seeds), timer)
+        fds = [sens.grad_fd(cfg, dist, key, seeds, names, h, batch(2 * len(names)), timer)
                for h in steps_fd]
         table = sens.gradient_table(names, J, g_ad, fds[0][0])
         if len(fds) > 1:
