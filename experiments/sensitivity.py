@@ -68,7 +68,7 @@ def _common(p, cmd):
     p.add_argument("--batch-size", type=int, default=0,
                    help="closed-loop runs per compiled call (0: " + {
                        "oat": "all points of one parameter x all seeds", "sobol": "32 sample rows x all seeds",
-                       "grad": "all finite-difference points of one seed"}[cmd] + ")")
+                       "grad": "2 runs per coefficient, the number of finite-difference points"}[cmd] + ")")
     p.add_argument("--vector-width", type=int, default=1,
                    help="runs vmapped together inside a batch (must divide the batch); 1 was fastest on CPU")
     p.add_argument("--out", default=os.path.join("results", "sensitivity"),
