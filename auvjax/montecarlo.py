@@ -123,7 +123,8 @@ def run_seed(cfg: MCConfig, dist: DisturbanceParams, base_key, seed, fractions=N
 def reduce_trace(cfg: MCConfig, scales, tr: closedloop.Trace) -> SeedResult:
     """A run's series -> per-seed statistics (shared by ``run_seed`` and ``run_seed_scaled``)."""
     st = metrics.stats(tr.cte, tr.t)
-    finite = jnp.all(jnp.isfinite(tr.s)) & jnp.all(jnp.isfinite(tr.cte))
+    # non-finite anywhere in what the run returns (not only the state) marks it diverged
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in (tr.s, tr.v, tr.cte, tr.u, tr.tau, tr.qp_x)]))
     inside = (jnp.max(jnp.where(jnp.isfinite(tr.cte), tr.cte, 0.0)) < ENVELOPE_CTE_M) & (
         jnp.max(jnp.abs(jnp.where(jnp.isfinite(tr.s[:, 4]), tr.s[:, 4], 0.0))) < ENVELOPE_PITCH)
     bins = jnp.searchsorted(jnp.asarray(HIST_EDGES[1:-1], tr.cte.dtype), tr.cte)

@@ -36,6 +36,7 @@ DEFAULT_PARAM_ERROR = "damping=0.05"
 SUMMARY_METRICS = ("cte_mean_m", "cte_max_m", "cte_min_m", "cte_rms_m", "cte_final_m", "qp_residual_max",
                    "qp_check_max_err", "state_limit_relaxed_steps", "qp_not_converged_steps")
 CHECK_TOL = {"float64": 1e-6, "float32": 1e-4}
+CHECK_DIGITS = 12  # ProxSuite check errors are reported to 1e-12 (the reference is solved to eps_abs 1e-12)
 CONTROLLERS = ("paper", "innerloop", "attitude")  # closedloop.CONTROLLERS (tests keep them equal)
 
 
@@ -244,7 +245,9 @@ def main(argv=None):
         for i in idx:
             q = closedloop.qp_data_from_states(sim, series["s"][i], series["v"][i])
             res = check.check_many(q, series["qp_x"][i], series["qp_relaxed"][i], penalty=sim.qp.penalty)
-            errs.append(res["err_inf"])
+            # to 1e-12, the reference's own accuracy (eps_abs): ProxSuite's last bits depend on its
+            # memory layout, which differs between processes; a resumed run must give the same tables
+            errs.append(np.round(res["err_inf"], CHECK_DIGITS))
         b["check_seed"] = b["seed"][np.asarray(idx, dtype=np.int64)]
         b["check_err"] = np.stack(errs)
         store.save(lo, b)
