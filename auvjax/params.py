@@ -102,8 +102,8 @@ def parse_param_error(spec: str) -> tuple[tuple[str, float], ...]:
             names = (name,)
         else:
             raise ValueError(
-                f"--param-error: unknown coefficient or group {name!r}; groups: {sorted(GROUPS)}, "
-                f"coefficients: {list(PERTURBABLE)}")
+                f"--param-error: unknown coefficient or group {name!r}; groups: {', '.join(sorted(GROUPS))}; "
+                f"coefficients: {', '.join(PERTURBABLE)}")
         for n in names:
             out[n] = frac
     return tuple((n, out[n]) for n in PERTURBABLE if n in out)

@@ -101,7 +101,7 @@ def test_qp_matches_proxsuite(seed, kinds, last, fixed, zero):
        fixed=fixed_vars)
 def test_qp_with_several_equality_rows_is_right_or_flagged(seed, n_equal, others, fixed):
     """Two or more equality rows: the fixed-rho ADMM (rho = 0.1) converges slowly on them and
-    about 3 % of such QPs end unconverged (measured over 480 draws; OSQP raises rho on equality
+    about 3 % of such QPs end unconverged (11 of 360 draws; OSQP raises rho on equality
     rows for this reason). Such a result must be flagged (not converged, status not SOLVED);
     one reported SOLVED must be right."""
     d = make_qp(seed, ["equal"] * n_equal + others[n_equal:], fixed, ())
@@ -156,9 +156,10 @@ def test_infeasible_qps_are_flagged_never_nan(seed, kind, kinds):
         assert np.all(soft.x >= d[5] - 1e-12) and np.all(soft.x <= d[6] + 1e-12)
 
 
-@pytest.mark.xfail(strict=True, reason="qp.py's ADMM certificate fires on about half of the clearly infeasible "
-                   "row sets after the 400 cold iterations (the rest end MAX_ITER, still flagged); see the README, "
-                   "'Reliability: bad input and resume'")
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="qp.py's ADMM certificate fires on only 33-57 % of clearly infeasible row sets after the "
+                   "400 cold iterations (the rest end MAX_ITER, still flagged); README, 'Reliability: bad input "
+                   "and resume'")
 def test_hard_infeasible_rows_are_reported_infeasible():
     statuses = [int(solve(make_infeasible(100 + i, kind, ["two-sided"] * M), HARD).status)
                 for i in range(6) for kind in ("beyond", "contradictory")]

@@ -79,6 +79,18 @@ def test_monte_carlo_bad_input_subprocess(tmp_path, args, needle):
     assert os.listdir(tmp_path) == []
 
 
+SCRIPTS = sorted(n for n in os.listdir(os.path.join(ROOT, "experiments")) if n.endswith(".py"))
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_every_cli_rejects_an_unknown_option_in_one_line(tmp_path, script):
+    """Every CLI in experiments/ uses cli.ArgumentParser: one line on stderr, exit 2, nothing written."""
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", script), "--frobnicate", "--out",
+                        str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert_usage_error(r, "error:")
+    assert os.listdir(tmp_path) == []
+
+
 def test_bad_input_fails_before_jax_is_imported():
     """Validation imports no JAX: the CLI module and auvjax.cli load without it."""
     code = (f"import sys; sys.argv = ['monte_carlo.py', '--seeds', '0']; sys.path.insert(0, {ROOT!r});"
