@@ -436,3 +436,14 @@ def test_planted_divergence_through_the_cli(planted, tmp_path, capsys, monkeypat
     assert any("QP steps did not converge" in w for w in warnings), cap.err
     assert "diverged" in cap.out  # the printed summary says how many it excluded
     assert json.loads((out / "config.json").read_text())["n_diverged"] == 1
+
+    # the same command again into the same folder replaces its outputs (here: with the clean batch)
+    monkeypatch.setattr(montecarlo, "run_batch", lambda cfg, dist, key, seeds, *a, **k: clean)
+    assert mc.main([*PLANTED, "--out", str(out)]) == 0
+    assert (out / "per_seed.csv").read_text().splitlines() == clean_lines
+    # other options need --overwrite, which first removes the old run's outputs (a stale figure here)
+    (out / "cte_time.png").write_bytes(b"stale")
+    with pytest.raises(SystemExit):
+        mc.main([*PLANTED, "--base-seed", "1", "--out", str(out)])
+    assert mc.main([*PLANTED, "--base-seed", "1", "--overwrite", "--out", str(out)]) == 0
+    assert not (out / "cte_time.png").exists() and runstore.read_identity(str(out))["options"]["base_seed"] == 1
