@@ -42,7 +42,8 @@ CONTROLLERS = ("paper", "innerloop", "attitude")  # closedloop.CONTROLLERS (test
 
 def build_parser():
     f = argparse.ArgumentDefaultsHelpFormatter
-    p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+    p = cli.ArgumentParser(prog="monte_carlo.py", description=__doc__.split("\n\n")[0],
+                           epilog=__doc__.split("\n\n", 1)[1],
                            formatter_class=lambda prog: f(prog, max_help_position=32))
     p.add_argument("--seeds", type=int, default=1000, help="number of seeds (Monte Carlo samples)")
     p.add_argument("--seed-start", type=int, default=0, help="first seed index; seed i is the same run in any chunk")
