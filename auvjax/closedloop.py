@@ -8,7 +8,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from auvjax import disturbances, inversion, metrics, mpc, plants, qp
+from auvjax import disturbances, inversion, metrics, mpc, plants, qp, structure
 from auvjax.disturbances import DisturbanceParams
 from auvjax.params import FALCON, PAPER_MPC, MPCConfig, VehicleParams
 from auvjax.trajectories import RASTER, Trajectory
@@ -45,6 +45,7 @@ class SimConfig:
     n_steps: int | None = None  # None: the trajectory's duration / T
     dtype: str = "float64"
     cold_steps: int = 2  # first steps solved with qp.iters_cold (start-up transient, no useful warm start)
+    qp_structure: bool = True  # solve with ``structure.operators`` (constant-H MPC QPs); False: dense
     controller: str = "paper"
     inner_gain: float = 10.0  # K, 1/s: inner velocity loop of "innerloop" and "attitude"
     q_att: float = 1.0  # "attitude": weight on predicted roll, pitch, yaw - yaw(0), 1/rad^2
@@ -162,8 +163,9 @@ def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
     cold = cfg.qp._replace(iters=cfg.qp.iters_cold)
     # line 7: QP (49); the start-up QPs (no useful warm start, the input saturated) get the
     # larger static budget (k is the scan index, never batched: a real branch under vmap).
-    sol = jax.lax.cond(k < cfg.cold_steps, lambda: qp.solve(qpk, cold, warm),
-                       lambda: qp.solve(qpk, cfg.qp, warm))
+    ops = structure.operators(c, s, cfg.qp) if cfg.qp_structure and cfg.controller != "attitude" else None
+    sol = jax.lax.cond(k < cfg.cold_steps, lambda: qp.solve(qpk, cold, warm, ops),
+                       lambda: qp.solve(qpk, cfg.qp, warm, ops))
     u = sol.x[:6]  # line 8, eq. (50)
     v_cmd = v_prev + u  # eq. (18)
     tau, tau_fn = _tau_fn(cfg, nominal_p, s, v, v_prev, u)  # line 9, eq. (52) (or the inner loop)

@@ -19,6 +19,7 @@ Statuses are reported, never raised.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -52,8 +53,11 @@ class Settings(NamedTuple):
     alpha: float = 1.6  # over-relaxation
     penalty: float = 1e5  # exact-penalty weight on general-row violation; inf = hard rows
     polish: bool = True
-    polish_rows: int = 12  # general rows the polish can hold active (k)
-    polish_rounds: int = 4  # active-set rounds: the ADMM guess, then primal-dual updates
+    polish_rows: int = 12  # general rows the dense polish can hold active (k)
+    polish_active: int = 32  # box entries the range-space polish (known H^-1) can hold active
+    polish_rounds: int = 3  # active-set rounds per polish: the ADMM guess, then primal-dual updates
+    polish_every: int = 10  # polish after every this many ADMM iterations (0: once, after all of them)
+    early_exit: bool = True  # stop at the first accepted polish (a while loop: reverse-mode AD needs False)
     tol: float | None = None  # absolute tolerance; None = 1e-8 (float64) / 1e-6 (float32)
 
 
@@ -65,11 +69,28 @@ class Warm(NamedTuple):
     y_c: jax.Array
 
 
+class Operators(NamedTuple):
+    """The scaled problem as linear maps, for a caller that knows its QP's structure.
+
+    Scaled variables xs = x / d, scaled rows e * (C x); the operators act on the scaled problem:
+    kinv(r) = (Hs + (sigma + rho) I + rho Cs'Cs)^-1 r with Hs = D H D, Cs = E C D;
+    cs(x) = Cs x; cst(y) = Cs' y. hinv: H^-1 (original units) for the range-space polish, or
+    None for the dense KKT polish. ``dense_operators`` builds them for any QP.
+    """
+
+    d: jax.Array
+    e: jax.Array
+    kinv: Callable
+    cs: Callable
+    cst: Callable
+    hinv: jax.Array | None = None
+
+
 class Result(NamedTuple):
     x: jax.Array  # solution (n,), always inside the box
     y_box: jax.Array  # box multipliers (<= 0 at lb, >= 0 at ub)
     y_c: jax.Array  # row multipliers (<= 0 at l, >= 0 at u), |y_c| <= penalty
-    iters: jax.Array  # ADMM iterations run (the static count)
+    iters: jax.Array  # ADMM iterations run (the static budget unless early_exit stopped sooner)
     prim_res: jax.Array  # max violation of the box and of the rows not relaxed
     dual_res: jax.Array  # ||Hx + f + y_box + C'y_c||_inf
     violation: jax.Array  # max violation of the hard rows l <= Cx <= u (> 0 when relaxed)
@@ -90,8 +111,29 @@ def _row_violation(Cx, l, u):
     return jnp.maximum(jnp.maximum(l - Cx, Cx - u), 0.0)
 
 
-def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> Result:
-    """Solve one QP. Batch with ``jax.vmap``; jit at the caller's boundary."""
+def dense_operators(qp: QP, settings: Settings = Settings()) -> Operators:
+    """Jacobi scaling (diag(Hs) = 1, unit row norms) and a dense Cholesky of K, for any QP."""
+    H, f, C = qp.H, qp.f, qp.C
+    n, dtype = f.shape[0], f.dtype
+    rho, sigma = settings.rho, settings.sigma
+    tiny = jnp.finfo(dtype).tiny
+    d = 1.0 / jnp.sqrt(jnp.maximum(jnp.diag(H), tiny))
+    Hs = d[:, None] * H * d[None, :]
+    Cd = C * d[None, :]
+    rn = jnp.max(jnp.abs(Cd), axis=1)
+    e = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)
+    Cs = e[:, None] * Cd
+    K = Hs + (sigma + rho) * jnp.eye(n, dtype=dtype) + rho * Cs.T @ Cs
+    Kinv = jsl.cho_solve(jsl.cho_factor(K), jnp.eye(n, dtype=dtype))
+    return Operators(d=d, e=e, kinv=lambda r: Kinv @ r, cs=lambda x: Cs @ x, cst=lambda y: Cs.T @ y)
+
+
+def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
+          ops: Operators | None = None) -> Result:
+    """Solve one QP. Batch with ``jax.vmap``; jit at the caller's boundary.
+
+    ``ops``: the scaled problem's linear maps when the caller knows a structure (they must
+    describe exactly ``qp``); None builds them densely."""
     H, f, C, l, u, lb, ub = qp
     n, m = f.shape[0], C.shape[0]
     dtype = f.dtype
@@ -100,22 +142,14 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
     soft = mu != float("inf")
     rho, sigma, alpha = settings.rho, settings.sigma, settings.alpha
     iters = settings.iters if warm is not None else settings.iters_cold
-    tiny = jnp.finfo(dtype).tiny
 
-    # Jacobi scaling: x = d * xs, rows scaled by e, so diag(Hs) = 1 and rows have unit norm.
-    d = 1.0 / jnp.sqrt(jnp.maximum(jnp.diag(H), tiny))
-    Hs = d[:, None] * H * d[None, :]
+    if ops is None:
+        ops = dense_operators(qp, settings)
+    d, e = ops.d, ops.e
     fs = d * f
-    Cd = C * d[None, :]
-    rn = jnp.max(jnp.abs(Cd), axis=1)
-    e = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)
-    Cs = e[:, None] * Cd
     ls, us = e * l, e * u
     lbs, ubs = lb / d, ub / d
     mus = mu / e if soft else None
-
-    K = Hs + (sigma + rho) * jnp.eye(n, dtype=dtype) + rho * Cs.T @ Cs
-    Kinv = jsl.cho_solve(jsl.cho_factor(K), jnp.eye(n, dtype=dtype))
 
     if warm is None:
         xs0 = jnp.zeros(n, dtype)
@@ -128,7 +162,7 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
         if soft:
             yc0 = jnp.clip(yc0, -mus, mus)
     zb0 = jnp.clip(xs0, lbs, ubs)
-    zc0 = Cs @ xs0
+    zc0 = ops.cs(xs0)
 
     def prox_rows(v):
         """z and y of the row update: projection (hard) or l1-distance prox (soft)."""
@@ -141,9 +175,9 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
 
     def body(_, c):
         xs, zb, zc, yb, yc, _, _ = c
-        rhs = sigma * xs - fs + rho * zb - yb + Cs.T @ (rho * zc - yc)
-        xt = Kinv @ rhs
-        zct = Cs @ xt
+        rhs = sigma * xs - fs + rho * zb - yb + ops.cst(rho * zc - yc)
+        xt = ops.kinv(rhs)
+        zct = ops.cs(xt)
         xs = alpha * xt + (1 - alpha) * xs
         wb = alpha * xt + (1 - alpha) * zb
         wc = alpha * zct + (1 - alpha) * zc
@@ -154,14 +188,64 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
         return xs, zb_new, zc_new, yb_new, yc_new, yb_new - yb, yc_new - yc
 
     init = (xs0, zb0, zc0, yb0, yc0, jnp.zeros(n, dtype), jnp.zeros(m, dtype))
-    xs, zb, zc, yb, yc, dyb, dyc = jax.lax.fori_loop(0, iters, body, init)
+    u_fin = jnp.where(jnp.isfinite(u), u, 0.0)
+    scale_d = 1.0 + jnp.max(jnp.abs(f))
 
-    # ADMM iterate in original units; the box is hard, so clip.
-    x_a = jnp.clip(d * zb, lb, ub)
-    yb_a = yb / d
-    yc_a = yc * e
-    sat = (jnp.abs(yc) >= mus * (1 - 1e-9)) if soft else jnp.zeros(m, bool)
-    sat_sign = jnp.where(sat, jnp.sign(yc), 0.0)
+    def iterate(state):
+        """The ADMM iterate in original units (the box is hard, so clip), saturated rows, scale."""
+        xs, zb, zc, yb, yc, _, _ = state
+        x_a = jnp.clip(d * zb, lb, ub)
+        sat = (jnp.abs(yc) >= mus * (1 - 1e-9)) if soft else jnp.zeros(m, bool)
+        scale_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(x_a)), jnp.max(jnp.abs(u_fin), initial=0.0))
+        return x_a, yb / d, yc * e, sat, jnp.where(sat, jnp.sign(yc), 0.0), scale_p
+
+    def polish(state):
+        """Polish rounds: the first guesses the active set from the ADMM iterate, later ones
+        from the previous round (a primal-dual active-set step); keep the first accepted."""
+        _, zb, zc, yb, yc, _, _ = state
+        x_a, yb_a, yc_a, sat, sat_sign, scale_p = iterate(state)
+        x_p, yb_p, yc_p, ok_p = x_a, yb_a, yc_a, jnp.array(False)
+        guess = (zb, zc, yb, yc)
+        for _ in range(settings.polish_rounds):
+            args = (*guess, lbs, ubs, ls, us, sat, sat_sign, mu if soft else 0.0)
+            if ops.hinv is None:
+                x_r, yb_r, yc_r, ok_r = _polish(qp, *args, settings.polish_rows, tol, scale_p, scale_d)
+            else:
+                x_r, yb_r, yc_r, ok_r = _polish_range(qp, ops.hinv, *args, settings.polish_active,
+                                                      settings.polish_rows, tol, scale_p, scale_d)
+            take = ok_r & ~ok_p
+            x_p = jnp.where(take, jnp.clip(x_r, qp.lb, qp.ub), x_p)
+            yb_p = jnp.where(take, yb_r, yb_p)
+            yc_p = jnp.where(take, yc_r, yc_p)
+            ok_p = ok_p | ok_r
+            guess = (x_r / d, e * (C @ x_r), yb_r * d, yc_r / e)
+        return (x_p, yb_p, yc_p), ok_p
+
+    # ADMM in chunks of polish_every iterations with a polish after each; the first accepted
+    # polish is kept. early_exit stops there (a while loop: forward-mode differentiable only);
+    # otherwise every chunk runs (a fixed schedule, reverse-mode differentiable).
+    chunk = settings.polish_every if (settings.polish and settings.polish_every) else iters
+    n_chunks = -(-iters // chunk)
+
+    def run_chunk(c):
+        state, best, ok, it = c
+        state = jax.lax.fori_loop(0, chunk, body, state)
+        if settings.polish:
+            sol, ok_r = polish(state)
+            take = ok_r & ~ok
+            best = jax.tree.map(lambda a, b: jnp.where(take, a, b), sol, best)
+            ok = ok | ok_r
+        return state, best, ok, it + chunk
+
+    c0 = (init, (jnp.zeros(n, dtype), jnp.zeros(n, dtype), jnp.zeros(m, dtype)), jnp.array(False),
+          jnp.array(0, jnp.int32))
+    if settings.early_exit and n_chunks > 1:
+        c = jax.lax.while_loop(lambda c: ~c[2] & (c[3] < n_chunks * chunk), run_chunk, c0)
+    else:
+        c = jax.lax.fori_loop(0, n_chunks, lambda _, c: run_chunk(c), c0)
+    state, (x_p, yb_p, yc_p), ok_p, iters_run = c
+    dyb, dyc = state[5], state[6]
+    x_a, yb_a, yc_a, sat, _, scale_p = iterate(state)
 
     def residuals(x, y_b, y_c):
         Cx = C @ x
@@ -171,27 +255,8 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
         dual = jnp.max(jnp.abs(H @ x + f + y_b + C.T @ y_c))
         return prim, dual, jnp.max(viol_rows, initial=0.0)
 
-    u_fin = jnp.where(jnp.isfinite(u), u, 0.0)
-    scale_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(x_a)), jnp.max(jnp.abs(u_fin), initial=0.0))
-    scale_d = 1.0 + jnp.max(jnp.abs(f))
     prim_a, dual_a, _ = residuals(x_a, yb_a, yc_a)
     ok_a = (prim_a <= tol * scale_p) & (dual_a <= tol * scale_d)
-
-    x_p, yb_p, yc_p, ok_p = x_a, yb_a, yc_a, jnp.array(False)
-    if settings.polish:
-        # Polish rounds: the first guesses the active set from the ADMM iterate, later ones
-        # from the previous round (a primal-dual active-set step); keep the first accepted.
-        guess = (zb, zc, yb, yc)
-        for _ in range(settings.polish_rounds):
-            x_r, yb_r, yc_r, ok_r = _polish(qp, *guess, lbs, ubs, ls, us, sat, sat_sign,
-                                            mu if soft else 0.0, settings.polish_rows, tol,
-                                            scale_p, scale_d)
-            take = ok_r & ~ok_p
-            x_p = jnp.where(take, jnp.clip(x_r, qp.lb, qp.ub), x_p)
-            yb_p = jnp.where(take, yb_r, yb_p)
-            yc_p = jnp.where(take, yc_r, yc_p)
-            ok_p = ok_p | ok_r
-            guess = (x_r / d, e * (C @ x_r), yb_r * d, yc_r / e)
 
     x = jnp.where(ok_p, x_p, x_a)
     y_b = jnp.where(ok_p, yb_p, yb_a)
@@ -209,7 +274,7 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
         relaxed = jnp.array(False)
         # OSQP primal infeasibility certificate on the last multiplier step (scaled).
         dy_n = jnp.maximum(jnp.max(jnp.abs(dyc), initial=0.0), jnp.max(jnp.abs(dyb)))
-        At_dy = dyb + Cs.T @ dyc
+        At_dy = dyb + ops.cst(dyc)
         sup = (jnp.sum(jnp.where(dyc > 0, jnp.where(jnp.isfinite(us), us * dyc, jnp.inf), 0.0))
                + jnp.sum(jnp.where(dyc < 0, jnp.where(jnp.isfinite(ls), ls * dyc, jnp.inf), 0.0))
                + jnp.sum(jnp.maximum(dyb, 0) * ubs + jnp.minimum(dyb, 0) * lbs))
@@ -218,10 +283,97 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None) -> 
     status = jnp.where(infeasible, INFEASIBLE,
                        jnp.where(relaxed, RELAXED, jnp.where(converged, SOLVED, MAX_ITER)))
     return Result(
-        x=x, y_box=y_b, y_c=y_c, iters=jnp.asarray(iters), prim_res=prim, dual_res=dual,
+        x=x, y_box=y_b, y_c=y_c, iters=iters_run, prim_res=prim, dual_res=dual,
         violation=viol, converged=converged, polished=ok_p, relaxed=relaxed,
         infeasible=infeasible, status=status,
     )
+
+
+def _guess(zb, zc, yb, yc, lbs, ubs, ls, us, sat):
+    """Active set guessed from a (scaled) primal-dual point: OSQP's polish rule."""
+    box_lo = zb - lbs < -yb
+    box_hi = (ubs - zb < yb) & ~box_lo
+    row_lo = (zc - ls < -yc) & ~sat
+    row_hi = (us - zc < yc) & ~sat & ~row_lo
+    return box_lo, box_hi, row_lo, row_hi
+
+
+def _compact(active, k, dtype):
+    """Indices of the first k True entries (padded with 0) and a mask of the real ones. A
+    cumulative sum and a scatter: much cheaper than top_k on CPU. The polish is accepted only
+    when all active entries fit (sum(active) <= k), so which k are kept otherwise is moot."""
+    pos = jnp.where(active, jnp.cumsum(active) - 1, k)
+    idx = jnp.zeros(k, jnp.int32).at[pos].set(jnp.arange(active.shape[0], dtype=jnp.int32), mode="drop")
+    return idx, (jnp.arange(k) < jnp.sum(active)).astype(dtype)
+
+
+def _accept(qp, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d):
+    """An active-set solution is the QP's when it is primal and dual feasible."""
+    H, f, C, l, u, lb, ub = qp
+    Cx = C @ x_p
+    tp, td = tol * scale_p, tol * scale_d
+    box_viol = jnp.max(jnp.maximum(jnp.maximum(lb - x_p, x_p - ub), 0.0))
+    row_viol = jnp.max(jnp.where(sat, 0.0, _row_violation(Cx, l, u)), initial=0.0)
+    sat_ok = jnp.all(jnp.where(sat_sign > 0, Cx - u >= -tp, True) & jnp.where(sat_sign < 0, l - Cx >= -tp, True))
+    sign_ok = (jnp.all(jnp.where(box_lo, y_b <= td, True) & jnp.where(box_hi, y_b >= -td, True))
+               & jnp.all(jnp.where(row_lo, y_c <= td, True) & jnp.where(row_hi, y_c >= -td, True)))
+    if mu:
+        sign_ok &= jnp.all(jnp.abs(y_c) <= mu * (1 + 1e-9) + td)
+    return (box_viol <= tp) & (row_viol <= tp) & sat_ok & sign_ok
+
+
+def _polish_range(qp, hinv, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, kb, kr, tol, scale_p, scale_d):
+    """Range-space solve on the guessed active set with a known H^-1. Equality rows: the kb most
+    likely active box entries and kr general rows; the Schur complement A H^-1 A' is a gather of
+    H^-1 for the box part, so its cost is in the (few) general rows."""
+    H, f, C, l, u, lb, ub = qp
+    n, m = f.shape[0], C.shape[0]
+    dtype = f.dtype
+    kb, kr = min(kb, n), min(kr, m)
+    box_lo, box_hi, row_lo, row_hi = _guess(zb, zc, yb, yc, lbs, ubs, ls, us, sat)
+    box, row = box_lo | box_hi, row_lo | row_hi
+
+    iB, eB = _compact(box, kb, dtype)
+    iR, eR = _compact(row, kr, dtype)
+    f_p = f + C.T @ (sat_sign * mu)  # saturated rows: the penalty's slope
+    Hf = hinv @ f_p
+    CR = C[iR] * eR[:, None]
+    HCt = hinv @ CR.T  # (n, kr)
+    bB = eB * jnp.where(box_lo[iB], lb[iB], ub[iB])
+    bR = eR * jnp.where(row_lo[iR], jnp.where(jnp.isfinite(l[iR]), l[iR], 0.0),
+                        jnp.where(jnp.isfinite(u[iR]), u[iR], 0.0))
+    S_BB = hinv[iB][:, iB] * (eB[:, None] * eB[None, :])
+    S_BR = HCt[iB] * eB[:, None]
+    S = jnp.concatenate([jnp.concatenate([S_BB, S_BR], axis=1),
+                         jnp.concatenate([S_BR.T, CR @ HCt], axis=1)])
+    e_k = jnp.concatenate([eB, eR])
+    S = S + jnp.diag(1.0 - e_k)  # unused slots: lambda = 0
+    rhs = -jnp.concatenate([bB + eB * Hf[iB], bR + CR @ Hf])
+    delta = 1e-12 if dtype == jnp.float64 else 1e-6  # dependent active rows (a velocity row = a box row)
+    k = kb + kr
+    cf = jsl.cho_factor(S + delta * jnp.trace(S) / k * jnp.eye(k, dtype=dtype))
+
+    def apply_At(lam):  # A' lam, (n,)
+        return jnp.zeros(n, dtype).at[iB].add(lam[:kb] * eB) + CR.T @ lam[kb:]
+
+    def apply_A(x):
+        return jnp.concatenate([eB * x[iB], CR @ x])
+
+    lam = jsl.cho_solve(cf, rhs)
+    x_p = -(Hf + hinv @ apply_At(lam))
+    b = jnp.concatenate([bB, bR])
+    for _ in range(2):  # iterative refinement on the KKT system [H A'; A 0] (f32: H^-1 and S are inexact)
+        r1 = -(H @ x_p + f_p + apply_At(lam))
+        Hr = hinv @ r1
+        dlam = jsl.cho_solve(cf, apply_A(Hr) - (b - apply_A(x_p)))
+        lam = lam + dlam
+        x_p = x_p + Hr - hinv @ apply_At(dlam)
+    lB, lR = lam[:kb] * eB, lam[kb:] * eR
+    y_b = jnp.zeros(n, dtype).at[iB].add(lB)
+    y_c = jnp.zeros(m, dtype).at[iR].add(lR) + sat_sign * mu
+    ok = (_accept(qp, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d)
+          & (jnp.sum(box) <= kb) & (jnp.sum(row) <= kr) & jnp.all(jnp.isfinite(lam)))
+    return x_p, y_b, y_c, ok
 
 
 def _polish(qp, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol, scale_p, scale_d):
@@ -230,10 +382,7 @@ def _polish(qp, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol, sca
     n, m = f.shape[0], C.shape[0]
     dtype = f.dtype
     k = min(k, m)
-    box_lo = zb - lbs < -yb
-    box_hi = (ubs - zb < yb) & ~box_lo
-    row_lo = (zc - ls < -yc) & ~sat
-    row_hi = (us - zc < yc) & ~sat & ~row_lo
+    box_lo, box_hi, row_lo, row_hi = _guess(zb, zc, yb, yc, lbs, ubs, ls, us, sat)
     active = row_lo | row_hi
     n_active = jnp.sum(active)
 
@@ -244,9 +393,7 @@ def _polish(qp, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol, sca
     rx = free * (-f_p - H @ xb) + xb
 
     if k > 0:
-        score = active.astype(dtype) + jnp.abs(yc) / (1.0 + jnp.max(jnp.abs(yc)))
-        _, idx = jax.lax.top_k(score, k)
-        e_k = active[idx].astype(dtype)
+        idx, e_k = _compact(active, k, dtype)
         tgt = jnp.where(row_lo[idx], jnp.where(jnp.isfinite(l[idx]), l[idx], 0.0),
                         jnp.where(jnp.isfinite(u[idx]), u[idx], 0.0))
         Ck = e_k[:, None] * C[idx] * free[None, :]
@@ -269,16 +416,6 @@ def _polish(qp, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol, sca
         y_c = y_c.at[idx].add(sol[n:] * e_k)
     g = H @ x_p + f + C.T @ y_c
     y_b = -g * (1.0 - free)
-
-    Cx = C @ x_p
-    tp, td = tol * scale_p, tol * scale_d
-    box_viol = jnp.max(jnp.maximum(jnp.maximum(lb - x_p, x_p - ub), 0.0))
-    row_viol = jnp.max(jnp.where(sat, 0.0, _row_violation(Cx, l, u)), initial=0.0)
-    sat_ok = jnp.all(jnp.where(sat_sign > 0, Cx - u >= -tp, True) & jnp.where(sat_sign < 0, l - Cx >= -tp, True))
-    sign_ok = (jnp.all(jnp.where(box_lo, y_b <= td, True) & jnp.where(box_hi, y_b >= -td, True))
-               & jnp.all(jnp.where(row_lo, y_c <= td, True) & jnp.where(row_hi, y_c >= -td, True)))
-    if mu:
-        sign_ok &= jnp.all(jnp.abs(y_c) <= mu * (1 + 1e-9) + td)
-    ok = ((box_viol <= tp) & (row_viol <= tp) & sat_ok & sign_ok & (n_active <= k)
-          & jnp.all(jnp.isfinite(sol)))
+    ok = (_accept(qp, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d)
+          & (n_active <= k) & jnp.all(jnp.isfinite(sol)))
     return x_p, y_b, y_c, ok  # unclipped: the next round reads its box violations

@@ -121,17 +121,21 @@ def test_empty_box_reported():
 
 
 def test_gradient_through_solver_matches_finite_differences(batch):
-    """d sum(x*)/d f through the unrolled solver (the polish makes it exact on the active set)."""
+    """d sum(x*)/d f through the unrolled solver (the polish makes it exact on the active set).
+    Reverse mode needs the fixed schedule (early_exit=False); forward mode works with either."""
     qps, _ = batch
     d = qps[0]
     q = qp.QP(*map(jnp.asarray, d))
+    fixed = SETTINGS._replace(early_exit=False)
 
     @jax.jit
     def loss(f):
-        return jnp.sum(qp.solve(q._replace(f=f), SETTINGS).x)
+        return jnp.sum(qp.solve(q._replace(f=f), fixed).x)
 
     g = jax.grad(loss)(q.f)
     h = 1e-6
     fd = np.array([(loss(q.f.at[i].add(h)) - loss(q.f.at[i].add(-h))) / (2 * h) for i in range(4)])
     # central differences: O(h^2) truncation (zero here, piecewise linear), 1e-16/h roundoff
     np.testing.assert_allclose(np.asarray(g[:4]), fd, atol=1e-6)
+    g_fwd = jax.jacfwd(lambda f: jnp.sum(qp.solve(q._replace(f=f), SETTINGS).x))(q.f)  # early exit
+    np.testing.assert_allclose(np.asarray(g_fwd[:4]), fd, atol=1e-6)
