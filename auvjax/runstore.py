@@ -110,3 +110,41 @@ class RunStore:
     def finish(self) -> None:
         """The final outputs are written: the batch files are no longer needed."""
         shutil.rmtree(self.batch_dir, ignore_errors=True)
+
+
+class NoStore:
+    """The store of a process that writes nothing (multi-host processes other than 0)."""
+
+    def completed(self) -> list[int]:
+        return []
+
+    def save(self, lo: int, arrays: dict) -> None:
+        pass
+
+    def finish(self) -> None:
+        pass
+
+
+def gather(done: dict[int, dict]) -> dict[int, dict]:
+    """All processes' batches ({first seed: arrays}) on every process (jax.distributed).
+
+    Each process's batches travel as one npz byte string through ``process_allgather`` (padded to
+    the longest), so processes may hold different numbers of batches."""
+    import io as _io
+
+    from jax.experimental import multihost_utils
+
+    buf = _io.BytesIO()
+    np.savez(buf, **{f"{lo}/{k}": np.asarray(v) for lo, b in done.items() for k, v in b.items()})
+    raw = np.frombuffer(buf.getvalue(), dtype=np.uint8)
+    sizes = np.asarray(multihost_utils.process_allgather(np.array([raw.size], dtype=np.int64))).reshape(-1)
+    padded = np.zeros(int(sizes.max()), dtype=np.uint8)
+    padded[:raw.size] = raw
+    every = np.asarray(multihost_utils.process_allgather(padded))
+    out: dict[int, dict] = {}
+    for p, size in enumerate(sizes):
+        with np.load(_io.BytesIO(every[p, :size].tobytes()), allow_pickle=False) as z:
+            for name in z.files:
+                lo, key = name.split("/", 1)
+                out.setdefault(int(lo), {})[key] = z[name]
+    return out

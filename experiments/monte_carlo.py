@@ -77,6 +77,11 @@ def build_parser():
                                  "..._<seeds>); each finished batch is saved in <out>/batches/ until the run ends")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group("multi-host (jax.distributed); every process runs the same command with its own "
+                             "--process-id, and process 0 gathers and writes the outputs")
+    g.add_argument("--coordinator", default=None, help="HOST:PORT of process 0's coordinator service")
+    g.add_argument("--num-processes", type=int, default=1, help="number of processes")
+    g.add_argument("--process-id", type=int, default=0, help="this process's index, 0 .. num-processes - 1")
     return p
 
 
@@ -102,6 +107,14 @@ def validate(a):
     cli.dtype(a.dtype)
     cli.count_or_all("--check", a.check)
     perr = cli.param_error(a.param_error)
+    cli.int_range("--num-processes", a.num_processes, 1, 4096)
+    cli.int_range("--process-id", a.process_id, 0, a.num_processes - 1)
+    if a.num_processes > 1:
+        host, _, port = (a.coordinator or "").rpartition(":")
+        if not host or not port.isdigit():
+            raise cli.UsageError(f"--coordinator must be HOST:PORT when --num-processes > 1, got {a.coordinator!r}")
+        if a.resume:
+            raise cli.UsageError("--resume is for single-process runs; rerun a multi-process run without it")
     if a.out is None:
         tag = a.param_error.replace("=", "").replace(",", "-").replace(".", "p")
         ctrl = "" if a.controller == "paper" else f"_{a.controller}"
@@ -210,6 +223,10 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    if args.num_processes > 1:  # before any computation; CPU collectives need gloo
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
     import jax.numpy as jnp
     import numpy as np
     import pandas as pd
@@ -230,8 +247,9 @@ def main(argv=None):
     names = [n for n, _ in perr]
     n_bins = montecarlo.HIST_EDGES.size - 1
 
+    lead = args.process_id == 0  # process 0 alone writes into --out
     store = runstore.RunStore.open(args.out, TOOL, options, resume=out_state.resume,
-                                   outputs=OUTPUTS if out_state.replace else ())
+                                   outputs=OUTPUTS if out_state.replace else ()) if lead else runstore.NoStore()
     saved = set(store.completed()) if out_state.resume else set()
     if args.resume and not out_state.found:
         print(f"--resume: no run in {args.out} yet, starting it", file=sys.stderr)
@@ -255,9 +273,14 @@ def main(argv=None):
 
     # a run smaller than one batch is not padded to a full batch
     batch_size = min(args.batch_size, -(-args.seeds // args.vector_width) * args.vector_width)
+    unit = len(jax.local_devices()) * args.vector_width  # seeds are split over this process's devices
+    batch_size = -(-batch_size // unit) * unit
     compile_s, n_loaded = None, 0
-    bar = tqdm(total=args.seeds, unit="seed", disable=args.quiet, desc="seeds", smoothing=0.1)
-    for seeds, n in montecarlo.batches(args.seed_start, args.seeds, batch_size):
+    share = [(seeds, n) for i, (seeds, n) in enumerate(montecarlo.batches(args.seed_start, args.seeds, batch_size))
+             if i % args.num_processes == args.process_id]  # this process's batches
+    bar = tqdm(total=sum(n for _, n in share), unit="seed", disable=args.quiet or not lead, desc="seeds",
+               smoothing=0.1)
+    for seeds, n in share:
         lo = int(seeds[0])
         if lo in saved:
             b = store.load(lo)
@@ -269,7 +292,7 @@ def main(argv=None):
                 continue
             print(f"warning: {store.path(lo)} unreadable or not this run's, computing it again", file=sys.stderr)
         tb = time.time()
-        res = jax.tree.map(np.asarray, montecarlo.run_batch(cfg, dist, base_key, jnp.asarray(seeds)))
+        res = jax.tree.map(np.asarray, montecarlo.run_batch_sharded(cfg, dist, base_key, jnp.asarray(seeds)))
         if compile_s is None:
             compile_s = time.time() - tb
         b = done[lo] = batch_arrays(res, seeds, n, sim.steps, n_bins)
@@ -284,6 +307,10 @@ def main(argv=None):
         fut.result()
     pool.shutdown()
     bar.close()
+    if args.num_processes > 1:
+        done = runstore.gather(done)  # every process's batches, on every process
+        if not lead:
+            return 0
     wall = time.time() - t0
 
     batches = [done[lo] for lo in sorted(done)]

@@ -1,0 +1,69 @@
+"""Scale-out: seeds sharded over devices (bit-identical per-seed rows) and a multi-host run of
+monte_carlo.py over jax.distributed (identical output tables). Both in subprocesses: the device
+count must be fixed before JAX starts, and two processes are two hosts."""
+
+import os
+import socket
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["--seeds", "4", "--steps", "12", "--batch-size", "1", "--check", "2", "--no-figures", "--quiet",
+        "--param-error", "damping=0.05"]
+
+SHARDED = r"""
+import jax, numpy as np, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+from auvjax import closedloop, disturbances, montecarlo
+assert len(jax.local_devices()) == 2
+cfg = montecarlo.MCConfig(sim=closedloop.SimConfig(plant="dynamic", n_steps=12),
+                          param_error=montecarlo.parse_param_error("damping=0.05"))
+dist, key, seeds = disturbances.parse("random"), jax.random.key(0), jnp.arange(4)
+a = montecarlo.run_batch(cfg, dist, key, seeds)
+b = montecarlo.run_batch_sharded(cfg, dist, key, seeds)
+assert len(b.cte_mean.sharding.device_set) == 2
+for f in a._fields:
+    x, y = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
+    if f == "qp_x":  # solution vectors: two compiled programs, same to the last bit or two
+        assert np.allclose(x, y, rtol=0, atol=1e-12), f
+    else:  # everything a per-seed row is made of
+        assert np.array_equal(x, y, equal_nan=True), f
+print("ok")
+"""
+
+
+def _env(**extra):
+    env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+    env.update(extra)
+    return env
+
+
+def test_sharded_batch_is_bit_identical_to_one_device():
+    r = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True, timeout=600,
+                       env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_write_what_one_process_writes(tmp_path):
+    script = os.path.join(ROOT, "experiments", "monte_carlo.py")
+    one, two = str(tmp_path / "one"), str(tmp_path / "two")
+    coord = f"127.0.0.1:{_free_port()}"
+    procs = [subprocess.Popen([sys.executable, script, *TINY, "--out", two, "--coordinator", coord,
+                               "--num-processes", "2", "--process-id", str(i)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+             for i in range(2)]
+    single = subprocess.run([sys.executable, script, *TINY, "--out", one], capture_output=True, text=True,
+                            timeout=600, env=_env())
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert single.returncode == 0, single.stderr[-2000:]
+    assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
+    for name in ("per_seed.csv", "summary.csv"):
+        with open(os.path.join(one, name), "rb") as f1, open(os.path.join(two, name), "rb") as f2:
+            assert f1.read() == f2.read(), name
+    assert not os.path.exists(os.path.join(two, "batches"))  # process 0 finished the run
