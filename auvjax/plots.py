@@ -279,3 +279,31 @@ def attitude_rates(runs: dict, title: str, path: str, residual: dict | None = No
     fig.tight_layout()
     io.save_figure(fig, path)
     plt.close(fig)
+
+
+def benchmark(df, path: str) -> None:
+    """experiments/benchmark.py: seeds/s against the number of seeds ("auvjax" rows, the loop as a
+    dotted level per plant) and against the batch size ("auvjax_batch_sweep" rows), log-log."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    styles = {"float64": "o-", "float32": "s--"}
+    colors = {"kinematic": "tab:blue", "dynamic": "tab:red"}
+    for (method, ax, x) in (("auvjax", axes[0], "seeds"), ("auvjax_batch_sweep", axes[1], "batch_size")):
+        d = df[df["method"] == method]
+        for (plant, dt), g in d.groupby(["plant", "dtype"], sort=False):
+            g = g.sort_values(x)
+            ax.plot(g[x], g["seeds_per_s"], styles.get(dt, "o-"), color=colors.get(plant), ms=4,
+                    label=f"auvjax {plant} {dt}")
+        for _, r in df[df["method"] == "loop"].iterrows():
+            ax.axhline(r["seeds_per_s"], color=colors.get(r["plant"]), ls=":", lw=1.2,
+                       label=f"loop {r['plant']} (NumPy + ProxSuite)")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("seeds" if x == "seeds" else "batch size (vmapped seeds)")
+        ax.set_ylabel("seeds / s")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    axes[0].set_title("throughput against the number of seeds", fontsize=9)
+    axes[1].set_title("throughput against the batch size", fontsize=9)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
