@@ -14,7 +14,9 @@ score interval, median time to loss over the lost seeds, median per-seed mean cr
 over the seeds that kept the path), per_seed.csv, config.json (options, versions, seconds per seed
 per controller, the ProxSuite check), margin.png; with --mechanism-only just lost_seed_attitude.png
 and mechanism.csv: one run per controller (--disturbance, seed --base-seed, --steps, default the
-whole trajectory) on a plant with every added-mass and damping coefficient x --mechanism-scale.
+whole trajectory) on a plant whose --mechanism-coefficients (default: every added-mass and damping
+coefficient) are multiplied by --mechanism-scale. --timing-only times one seed per controller through
+the engine, the controllers interleaved, --timing-repeats times (compile excluded): timing.csv.
 
     python experiments/robustness.py                      # the default study: 3 x (1 + 7 x 5) x 100 runs
     python experiments/robustness.py --seeds 4 --errors 0,0.05 --groups all --steps 60   # a quick look
@@ -65,15 +67,24 @@ def build_parser():
     p.add_argument("--plant", default="dynamic", help="kinematic or dynamic")
     p.add_argument("--dtype", default="float64", help="float64 or float32")
     p.add_argument("--qp-iters", type=int, default=100, help="ADMM iterations per warm-started QP")
+    p.add_argument("--dense-qp", action="store_true",
+                   help="solve every QP with the generic dense path (the attitude variant always does: its H "
+                        "depends on the attitude); default: the structured constant-H path where it applies")
     p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole trajectory)")
     p.add_argument("--batch-size", type=int, default=50, help="seeds per compiled batch")
     p.add_argument("--check", default="1",
                    help="ProxSuite check of every QP of those of the first K seeds of each point that kept the "
                         "path (a lost run's QPs are flagged relaxed or not converged), 'all' or 'none'")
     p.add_argument("--mechanism-only", action="store_true",
-                   help="only the mechanism figure and mechanism.csv: one run per controller on a plant with "
-                        "every added-mass and damping coefficient x --mechanism-scale")
+                   help="only the mechanism figure and mechanism.csv: one run per controller on a plant whose "
+                        "--mechanism-coefficients are multiplied by --mechanism-scale")
     p.add_argument("--mechanism-scale", type=float, default=1.05, help="plant scale factor of --mechanism-only")
+    p.add_argument("--mechanism-coefficients", default="added_mass,damping",
+                   help="comma-separated groups or coefficient names scaled in --mechanism-only")
+    p.add_argument("--timing-only", action="store_true",
+                   help="only timing.csv: seconds per seed of each controller (nominal plant, interleaved repeats, "
+                        "median, compile excluded)")
+    p.add_argument("--timing-repeats", type=int, default=5, help="repeats of --timing-only")
     cli.add_out_options(p, default=os.path.join("results", "robustness"), resume=True,
                         help_out="output folder; finished batches are kept in <out>/batches/ until the run ends")
     p.add_argument("--no-figures", action="store_true", help="skip margin.png")
@@ -125,6 +136,15 @@ def validate(a):
     cli.int_range("--batch-size", a.batch_size, 1, cli.MAX_BATCH)
     cli.count_or_all("--check", a.check)
     cli.number("--mechanism-scale", a.mechanism_scale, lo=0.0, hi=10.0, lo_open=True)
+    cli.int_range("--timing-repeats", a.timing_repeats, 1, 1000)
+    if a.mechanism_only and a.timing_only:
+        raise cli.UsageError("--mechanism-only and --timing-only: give one of them")
+    items = _list("--mechanism-coefficients", a.mechanism_coefficients)
+    bad = [x for x in items if x not in params.GROUPS and x not in params.PERTURBABLE]
+    if bad:
+        raise cli.UsageError(f"--mechanism-coefficients: unknown {', '.join(map(repr, bad))}; groups: "
+                             f"{', '.join(params.GROUPS)}, or coefficient names ({', '.join(params.PERTURBABLE)})")
+    a.mechanism_names = [n for n, _ in params.parse_param_error(",".join(f"{x}=0" for x in items))]
     return sorted(errors), groups, controllers
 
 
@@ -132,7 +152,7 @@ def sim_config(a, controller):
     from auvjax import closedloop, qp, trajectories
 
     return closedloop.SimConfig(trajectory=trajectories.get(a.trajectory), plant=a.plant, dtype=a.dtype,
-                                n_steps=a.steps, qp=qp.Settings(iters=a.qp_iters),
+                                n_steps=a.steps, qp=qp.Settings(iters=a.qp_iters), qp_structure=not a.dense_qp,
                                 controller=controller, inner_gain=a.inner_gain, q_att=a.q_att, q_rate=a.q_rate)
 
 
@@ -143,10 +163,9 @@ def mechanism(a, controllers):
     import pandas as pd
 
     from auvjax import closedloop, disturbances, io, metrics, model, montecarlo, plots
-    from auvjax.params import ADDED_MASS, FALCON, LINEAR_DAMPING, QUADRATIC_DAMPING
+    from auvjax.params import FALCON
 
-    names = ADDED_MASS + LINEAR_DAMPING + QUADRATIC_DAMPING
-    plant = FALCON._replace(**{n: a.mechanism_scale * getattr(FALCON, n) for n in names})
+    plant = FALCON._replace(**{n: a.mechanism_scale * getattr(FALCON, n) for n in a.mechanism_names})
     dist = disturbances.parse(a.disturbance)
     runs, rows, residual = {}, [], {}
     n_err = jax.jit(jax.vmap(lambda s, v: (model.N(FALCON, s, v) - model.N(plant, s, v))[3:]))
@@ -157,7 +176,8 @@ def mechanism(a, controllers):
         residual[c] = np.asarray(n_err(tr.s, tr.v))
         tr = jax.tree.map(np.asarray, tr)
         runs[c] = tr
-        rows.append(dict(controller=c, plant_scale=a.mechanism_scale, disturbance=a.disturbance,
+        rows.append(dict(controller=c, coefficients=a.mechanism_coefficients, plant_scale=a.mechanism_scale,
+                         disturbance=a.disturbance,
                          steps=tr.t.size, lost=bool(lost),
                          time_to_loss_s=float(ttl), cte_mean_m=float(st.mean), cte_max_m=float(st.max),
                          roll_abs_max_rad=float(np.abs(tr.s[:, 3]).max()),
@@ -171,11 +191,50 @@ def mechanism(a, controllers):
     keep = {c: r.t <= MECHANISM_PLOT_S for c, r in runs.items()}
     first = {c: jax.tree.map(lambda x, k=keep[c]: x[k], r) for c, r in runs.items()}
     dname = "no" if a.disturbance == "none" else a.disturbance
-    plots.attitude_rates(first, f"{a.trajectory}, {a.plant} plant, added mass and damping x{a.mechanism_scale:g}, "
+    what = a.mechanism_coefficients.replace(",", " + ").replace("_", " ")
+    plots.attitude_rates(first, f"{a.trajectory}, {a.plant} plant, {what} x{a.mechanism_scale:g}, "
                                 f"{dname} disturbance", os.path.join(a.out, "lost_seed_attitude.png"),
                          residual={c: residual[c][keep[c]] for c in runs})
     print(pd.DataFrame(rows).round(4).to_string(index=False))
     print(f"outputs in {a.out}/ (lost_seed_attitude.png, mechanism.csv)")
+    return 0
+
+
+def time_controllers(a, controllers):
+    """Seconds per seed through ``montecarlo.run_batch`` (one seed, nominal plant), controllers interleaved."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import pandas as pd
+
+    from auvjax import disturbances, io, montecarlo, robustness
+
+    dist, key = disturbances.parse(a.disturbance), jax.random.key(a.base_seed)
+    fns, compile_s = {}, {}
+    for c in controllers:
+        cfg = montecarlo.MCConfig(sim=sim_config(a, c), param_error=robustness.PARAM_ERROR)
+        fr = jnp.zeros(len(robustness.PARAM_ERROR), cfg.sim.dtype)
+        t0 = time.perf_counter()
+        fns[c] = montecarlo.run_batch.lower(cfg, dist, key, jnp.zeros(1, jnp.int32), fr).compile()
+        compile_s[c] = time.perf_counter() - t0
+        fns[c] = (fns[c], fr)
+    times = {c: [] for c in controllers}
+    for r in range(a.timing_repeats + 1):  # round 0 warms up
+        for c in controllers:
+            fn, fr = fns[c]
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(dist, key, jnp.asarray([r], jnp.int32), fr))
+            if r:
+                times[c].append(time.perf_counter() - t0)
+    base = np.median(times[controllers[0]])
+    rows = [dict(controller=c, steps=sim_config(a, c).steps, seconds_per_seed_median=np.median(t),
+                 seconds_per_seed_min=np.min(t), seconds_per_seed_max=np.max(t), repeats=len(t),
+                 ratio_to_first=np.median(t) / base, compile_s=compile_s[c], device=str(jax.devices()[0]),
+                 jax=jax.__version__) for c, t in times.items()]
+    os.makedirs(a.out, exist_ok=True)
+    io.write_csv(pd.DataFrame(rows), os.path.join(a.out, "timing.csv"))
+    print(pd.DataFrame(rows).drop(columns=["device", "jax"]).round(4).to_string(index=False))
+    print(f"outputs in {a.out}/ (timing.csv)")
     return 0
 
 
@@ -192,6 +251,8 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     if args.mechanism_only:
         return mechanism(args, controllers)
+    if args.timing_only:
+        return time_controllers(args, controllers)
 
     import jax.numpy as jnp
     import numpy as np

@@ -8,7 +8,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from auvjax import check, closedloop, disturbances, inversion, metrics, model, montecarlo, mpc, params, plants, qp
+from auvjax import (
+    check,
+    closedloop,
+    disturbances,
+    inversion,
+    metrics,
+    model,
+    montecarlo,
+    mpc,
+    params,
+    plants,
+    qp,
+    structure,
+)
 from auvjax.params import FALCON
 
 STEPS = 140  # 70 s: the first leg and the first sharp turn of the raster (t = 60 s)
@@ -42,8 +55,10 @@ def _reference_loop(cfg, plant_p, nominal_p, dist, key):
         t = k.astype(s.dtype) * c.T
         qpk = mpc.build_qp(c, cfg.trajectory, s, v, k)
         warm = mpc.shift(c, warm)
-        sol = jax.lax.cond(k < cfg.cold_steps, lambda: qp.solve(qpk, cfg.qp._replace(iters=cfg.qp.iters_cold), warm),
-                           lambda: qp.solve(qpk, cfg.qp, warm))
+        ops = structure.operators(c, s, cfg.qp) if cfg.qp_structure else None  # as closedloop.step
+        sol = jax.lax.cond(k < cfg.cold_steps,
+                           lambda: qp.solve(qpk, cfg.qp._replace(iters=cfg.qp.iters_cold), warm, ops),
+                           lambda: qp.solve(qpk, cfg.qp, warm, ops))
         u = sol.x[:6]
         vdot = u / c.T
         d = disturbances.velocity(dist, key, k, t)

@@ -149,6 +149,7 @@ def test_cli_tiny_margin_run_end_to_end(tmp_path):
     (["--controllers", "pid"], "--controllers"),
     (["--loss-threshold", "0"], "--loss-threshold"),
     (["--seeds", "0"], "--seeds"),
+    (["--mechanism-only", "--mechanism-coefficients", "fins"], "--mechanism-coefficients"),
 ])
 def test_cli_bad_input_one_line_exit_2(tmp_path, args, needle):
     out = tmp_path / "never"
