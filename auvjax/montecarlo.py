@@ -11,6 +11,7 @@ error, so host memory grows with the batch, not with the number of seeds.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -147,6 +148,30 @@ def _run_batch(cfg: MCConfig, dist, base_key, seeds, fractions=None):
 
 
 run_batch = jax.jit(_run_batch, static_argnames=("cfg",))
+
+
+@functools.cache
+def _sharded(cfg: MCConfig, n_devices: int):
+    mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()[:n_devices]), ("seeds",))
+    spec = jax.sharding.PartitionSpec("seeds")
+    fn = jax.shard_map(lambda dist, key, seeds: _run_batch(cfg, dist, key, seeds), mesh=mesh,
+                       in_specs=(jax.sharding.PartitionSpec(), jax.sharding.PartitionSpec(), spec),
+                       out_specs=spec, check_vma=False)
+    return jax.jit(fn), jax.sharding.NamedSharding(mesh, spec)
+
+
+def run_batch_sharded(cfg: MCConfig, dist, base_key, seeds, n_devices: int | None = None):
+    """``run_batch`` with the seeds split over the local devices (``shard_map``): each device
+    runs the same single-seed program on its share, so every seed's row is bit-identical to a
+    one-device run. ``len(seeds)`` must be a multiple of n_devices x vector_width."""
+    n_devices = n_devices or len(jax.local_devices())
+    if n_devices == 1:
+        return run_batch(cfg, dist, base_key, seeds)
+    if len(seeds) % (n_devices * cfg.vector_width):
+        raise ValueError(f"batch of {len(seeds)} seeds is not a multiple of {n_devices} devices x "
+                         f"vector_width {cfg.vector_width}")
+    fn, sharding = _sharded(cfg, n_devices)
+    return fn(dist, base_key, jax.device_put(jnp.asarray(seeds), sharding))
 
 
 def batches(seed_start: int, n_seeds: int, batch_size: int):
