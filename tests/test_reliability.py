@@ -8,6 +8,7 @@ message each gets.
 import importlib.util
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -292,20 +293,28 @@ def test_sigkill_during_writes_leaves_a_complete_file(tmp_path):
     assert os.listdir(tmp_path) == ["big.json"]
 
 
-WRITERS = ("to_csv(", "savefig(", "np.save", "json.dump(", ".write_text(", ".write_bytes(", "tofile(")
+WRITE_CALL = re.compile(r"(?:\.to_csv|\.savefig|np\.save\w*|json\.dump|\.tofile)\(\s*(\w*)|\.write_(?:text|bytes)\(")
+BUFFER = re.compile(r"(\w+)\s*=\s*[\w.]*(?:BytesIO|StringIO)\(")
 
 
 def test_every_output_goes_through_io():
-    """No module of the package or the experiments writes a file except through auvjax.io."""
+    """No module of the package or the experiments writes a file except through auvjax.io
+    (serialising into an in-memory BytesIO/StringIO buffer is not a file write; a scratch file
+    that is no output may say so on its line with the comment '# io: not an output')."""
     offenders = []
     for folder in ("auvjax", "experiments"):
         for name in sorted(os.listdir(os.path.join(ROOT, folder))):
             if not name.endswith(".py") or (folder, name) == ("auvjax", "io.py"):
                 continue
             text = open(os.path.join(ROOT, folder, name)).read()
-            offenders += [f"{folder}/{name}: {w}" for w in WRITERS if w in text]
-            offenders += [f"{folder}/{name}: open(..., 'w')" for line in text.splitlines()
-                          if "open(" in line and ('"w"' in line or "'w'" in line or '"wb"' in line)]
+            buffers = set(BUFFER.findall(text))
+            for n, line in enumerate(text.splitlines(), 1):
+                if "# io: not an output" in line:
+                    continue
+                calls = [m for m in WRITE_CALL.finditer(line) if m.group(1) not in buffers or not m.group(1)]
+                if calls or ("open(" in line and any(f"{q}{m}{q}" in line for m in ("w", "wb", "a", "x")
+                                                     for q in "\"'")):
+                    offenders.append(f"{folder}/{name}:{n}: {line.strip()}")
     assert offenders == []
 
 
