@@ -143,8 +143,12 @@ def _run_batch(cfg: MCConfig, dist, base_key, seeds, fractions=None):
     """All seeds of a batch in one compiled call: ``vmap`` over chunks of ``cfg.vector_width``
     seeds, ``lax.map`` over the chunks (the batch size must be a multiple of the width).
     ``fractions``: optional traced error sizes (see ``draw_scales``)."""
-    width = cfg.vector_width if cfg.vector_width > 1 else None
-    return jax.lax.map(lambda i: run_seed(cfg, dist, base_key, i, fractions), seeds, batch_size=width)
+    if cfg.vector_width == 1:
+        return jax.lax.map(lambda i: run_seed(cfg, dist, base_key, i, fractions), seeds)
+    # lax.map(batch_size=w) by hand: it cannot reshape zero-size outputs (no parameter error: scales (0,))
+    n, w = seeds.shape[0], cfg.vector_width
+    out = jax.lax.map(jax.vmap(lambda i: run_seed(cfg, dist, base_key, i, fractions)), seeds.reshape(n // w, w))
+    return jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), out)
 
 
 run_batch = jax.jit(_run_batch, static_argnames=("cfg",))
