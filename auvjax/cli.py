@@ -39,11 +39,15 @@ the option's name):
 - ``seed_range(seed_start, seeds)``: seed indices must fit the 32-bit ``fold_in`` data
 - ``options(args, exclude=OUTPUT_ONLY) -> dict``: the options that define a run (everything but
   where and how outputs are shown: --out, --quiet, --overwrite, --resume, --no-figures,
-  --save-traces); ``defaults(parser) -> dict``
+  --save-traces, and the process layout --coordinator, --num-processes, --process-id);
+  ``defaults(parser) -> dict``
+- ``warn(message)``: an end-of-run warning line on stderr (the run still exits 0)
 - ``check_out(path, tool, options, defaults, overwrite=False, resume=False, option="--out") -> OutState``:
   refuses a path that is a file, lies under a file, or is not writable; a folder that holds a run of
   another tool or with other options (unless ``overwrite``); ``resume`` with other options;
   ``resume`` together with ``overwrite``. Rerunning the same options is allowed (outputs replaced).
+  ``OutState(found, resume, replace)``: a run of these options is there; continue it; an
+  ``--overwrite`` replaces a run of other options (pass its outputs to ``RunStore.open`` to remove them).
 """
 
 from __future__ import annotations
@@ -72,8 +76,10 @@ MAX_QP_ITERS = 100_000
 MAX_STEPS = 100_000
 SEED_SPACE = 2**32  # fold_in folds 32-bit data: seed indices beyond it would repeat
 
-# Options that say where and how outputs are shown, not what is computed.
-OUTPUT_ONLY = ("out", "quiet", "overwrite", "resume", "no_figures", "save_traces")
+# Options that say where and how outputs are shown, or how the work is spread over processes
+# (each process of a multi-process run has its own --process-id), not what is computed.
+OUTPUT_ONLY = ("out", "quiet", "overwrite", "resume", "no_figures", "save_traces", "coordinator", "num_processes",
+               "process_id")
 
 
 class UsageError(ValueError):
