@@ -171,7 +171,7 @@ try:
 except SystemExit as e:
     code = e.code
 peak = next(int(x.split()[1]) for x in open("/proc/self/status") if x.startswith("VmHWM:"))
-open(rss_file, "w").write(str(peak / 1024.0))
+open(rss_file, "w").write(str(peak / 1024.0))  # io: not an output (a scratch file the parent reads)
 sys.exit(code)
 """
 
