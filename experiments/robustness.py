@@ -85,6 +85,9 @@ def build_parser():
                    help="only timing.csv: seconds per seed of each controller (nominal plant, interleaved repeats, "
                         "median, compile excluded)")
     p.add_argument("--timing-repeats", type=int, default=5, help="repeats of --timing-only")
+    p.add_argument("--timing-error", type=float, default=0.0,
+                   help="--timing-only plant: uniform error of this size on every coefficient (group 'all'), "
+                        "seed r's draw in repeat r")
     cli.add_out_options(p, default=os.path.join("results", "robustness"), resume=True,
                         help_out="output folder; finished batches are kept in <out>/batches/ until the run ends")
     p.add_argument("--no-figures", action="store_true", help="skip margin.png")
@@ -137,6 +140,7 @@ def validate(a):
     cli.count_or_all("--check", a.check)
     cli.number("--mechanism-scale", a.mechanism_scale, lo=0.0, hi=10.0, lo_open=True)
     cli.int_range("--timing-repeats", a.timing_repeats, 1, 1000)
+    cli.number("--timing-error", a.timing_error, lo=0.0, hi=0.99)
     if a.mechanism_only and a.timing_only:
         raise cli.UsageError("--mechanism-only and --timing-only: give one of them")
     items = _list("--mechanism-coefficients", a.mechanism_coefficients)
@@ -201,7 +205,8 @@ def mechanism(a, controllers):
 
 
 def time_controllers(a, controllers):
-    """Seconds per seed through ``montecarlo.run_batch`` (one seed, nominal plant), controllers interleaved."""
+    """Seconds per seed through ``montecarlo.run_batch`` (one seed, --timing-error on group 'all'), controllers
+    interleaved."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -213,7 +218,7 @@ def time_controllers(a, controllers):
     fns, compile_s = {}, {}
     for c in controllers:
         cfg = montecarlo.MCConfig(sim=sim_config(a, c), param_error=robustness.PARAM_ERROR)
-        fr = jnp.zeros(len(robustness.PARAM_ERROR), cfg.sim.dtype)
+        fr = jnp.asarray(robustness.fractions("all", a.timing_error), cfg.sim.dtype)
         t0 = time.perf_counter()
         fns[c] = montecarlo.run_batch.lower(cfg, dist, key, jnp.zeros(1, jnp.int32), fr).compile()
         compile_s[c] = time.perf_counter() - t0
@@ -227,7 +232,8 @@ def time_controllers(a, controllers):
             if r:
                 times[c].append(time.perf_counter() - t0)
     base = np.median(times[controllers[0]])
-    rows = [dict(controller=c, steps=sim_config(a, c).steps, seconds_per_seed_median=np.median(t),
+    rows = [dict(controller=c, steps=sim_config(a, c).steps, plant_error=a.timing_error,
+                 dense_qp=a.dense_qp, seconds_per_seed_median=np.median(t),
                  seconds_per_seed_min=np.min(t), seconds_per_seed_max=np.max(t), repeats=len(t),
                  ratio_to_first=np.median(t) / base, compile_s=compile_s[c], device=str(jax.devices()[0]),
                  jax=jax.__version__) for c, t in times.items()]
