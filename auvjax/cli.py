@@ -279,3 +279,14 @@ def _writable_folder(path: str, option: str) -> None:
 def warn(message: str) -> None:
     """An end-of-run warning on stderr (the run still exits 0)."""
     print(f"warning: {message}", file=sys.stderr)
+
+
+def git_commit() -> str:
+    """The checkout's HEAD commit, recorded in every run's config ("unknown" outside git)."""
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                              cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"

@@ -23,7 +23,6 @@ import argparse
 import concurrent.futures
 import os
 import platform
-import subprocess
 import sys
 import time
 
@@ -121,14 +120,6 @@ def validate(a):
         a.out = os.path.join("results", "monte_carlo",
                              f"{a.trajectory}_{a.disturbance}_{a.plant}{ctrl}_{tag}_{a.dtype}_s{a.seeds}")
     return perr
-
-
-def git_commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                              cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or "unknown"
-    except Exception:
-        return "unknown"
 
 
 # SeedResult fields that are per-step series: reduced (cte_bins) or checked (the rest), not saved
@@ -324,7 +315,7 @@ def main(argv=None):
                     p99_err=float(np.quantile(errs, 0.99)) if errs.size else None,
                     n_over_tolerance=int((errs > tol).sum()))
     n_div, n_lost = int(per_seed.diverged.sum()), int(per_seed.lost.sum())
-    config = dict(options=vars(args), param_error=dict(perr), git_commit=git_commit(),
+    config = dict(options=vars(args), param_error=dict(perr), git_commit=cli.git_commit(),
                   versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
                                 proxsuite=getattr(proxsuite, "__version__", "unknown"), pandas=pd.__version__),
                   device=str(jax.devices()[0]), wall_s=wall, first_batch_s_incl_compile=compile_s,

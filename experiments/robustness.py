@@ -338,7 +338,7 @@ def main(argv=None):
     checks = pd.DataFrame(checks)
     n_qps = int(checks.n_qps.sum()) if len(checks) else 0
     config = dict(
-        options=options, git_commit=cli_git_commit(), wall_s=wall, timing=timing,
+        options=options, git_commit=cli.git_commit(), wall_s=wall, timing=timing,
         n_runs=len(controllers) * len(runs) * args.seeds,
         interval="Wilson score interval, 95 % (z = 1.959964), of the lost fraction k / n",
         loss=f"cross-track error > {args.loss_threshold} m at any step with t >= 5 s, or state outside the envelope "
@@ -375,16 +375,6 @@ def main(argv=None):
                  f"(qp_check.csv)")
     print(f"outputs in {args.out}/")
     return 0
-
-
-def cli_git_commit():
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                              cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or "unknown"
-    except Exception:
-        return "unknown"
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import subprocess
 import sys
 import time
 
@@ -167,14 +166,6 @@ def validate(p, a):
     return prm
 
 
-def git_commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                              cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or "unknown"
-    except Exception:
-        return "unknown"
-
-
 class Timer:
     """Wall time of the compiled batches: the first (with compile) apart from the rest."""
 
@@ -311,7 +302,7 @@ def main(argv=None):
         for name, fn, data in figures:
             getattr(plots, fn)(data, os.path.join(out, name))
 
-    config = dict(options=vars(args), git_commit=git_commit(), wall_s=wall, loss_threshold_m=threshold,
+    config = dict(options=vars(args), git_commit=cli.git_commit(), wall_s=wall, loss_threshold_m=threshold,
                   output="J = mean over seeds of the per-seed mean cross-track error after 5 s, a lost seed "
                          "counted as the loss threshold; sobol and grad normalised: log J",
                   versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
