@@ -50,6 +50,8 @@ def test_random_qps_match_proxsuite(batch):
         c = check.check(*d, np.asarray(res.x[i]))
         assert c.ref_status == "PROXQP_SOLVED"
         assert c.err_inf <= TOL64, (i, c.err_inf)
+        x_cold, status, _ = check.reference(*d)  # no warm start: ProxSuite on its own
+        assert status == "PROXQP_SOLVED" and np.max(np.abs(x_cold - c.x_ref)) <= TOL64, i
         assert c.max_violation <= 1e-9
         assert abs(c.obj_gap) <= 1e-8 * (1 + abs(check.objective(*d[:5], c.x_ref)))
         n_active_box += int(np.sum(np.isclose(c.x_ref, d[5]) | np.isclose(c.x_ref, d[6])))
@@ -64,6 +66,21 @@ def test_kkt_residuals_small(batch):
     _, res = batch
     assert float(jnp.max(res.prim_res)) <= 1e-9
     assert float(jnp.max(res.dual_res)) <= 1e-7
+
+
+def test_check_certifies_an_optimum_and_is_not_fooled_by_a_wrong_sign_kkt_point():
+    """check's warm start (x, active-set multipliers) must certify only true optima.
+    min 1/2 x'x - x_1 + x_2 over the box [0, 2]^2: the optimum (1, 0) is accepted without
+    iterating; (0, 0) meets stationarity with x_1's lower-bound multiplier of the wrong
+    sign, so ProxSuite must iterate back to (1, 0) and report the distance 1."""
+    H, f = np.eye(2), np.array([-1.0, 1.0])
+    C, l, u = np.zeros((1, 2)), np.array([-np.inf]), np.array([np.inf])
+    lb, ub = np.zeros(2), np.full(2, 2.0)
+    good = check.check(H, f, C, l, u, lb, ub, np.array([1.0, 0.0]))
+    assert good.ref_status == "PROXQP_SOLVED" and good.ref_iters == 0 and good.err_inf <= 1e-12
+    bad = check.check(H, f, C, l, u, lb, ub, np.array([0.0, 0.0]))
+    assert bad.ref_status == "PROXQP_SOLVED" and bad.ref_iters > 0
+    assert abs(bad.err_inf - 1.0) <= 1e-9 and np.allclose(bad.x_ref, [1.0, 0.0], atol=1e-9)
 
 
 def test_vmap_equals_single_solves(batch):
@@ -86,7 +103,7 @@ def test_same_result_without_jit():
     rng = np.random.default_rng(5)
     d = random_qp(rng, n=6, m=4)
     q = qp.QP(*map(jnp.asarray, d))
-    s = SETTINGS._replace(iters_cold=10, polish_rounds=2)
+    s = SETTINGS._replace(iters_cold=10, polish_rounds=1)  # op by op: keep it short
     with jax.disable_jit():
         r0 = qp.solve(q, s)
     r1 = _solve(q, s)
