@@ -142,6 +142,18 @@ def choice(option: str, value: str, allowed) -> str:
     return value
 
 
+def name_list(option: str, text: str, allowed=None) -> list[str]:
+    """A comma-separated list of distinct names, each in ``allowed`` (when given)."""
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    if not items or len(set(items)) != len(items):
+        raise UsageError(f"{option} must be a comma-separated list without repeats, got {text!r}")
+    if allowed is not None:
+        bad = [x for x in items if x not in allowed]
+        if bad:
+            raise UsageError(f"{option}: unknown {', '.join(map(repr, bad))}; allowed: {', '.join(allowed)}")
+    return items
+
+
 def trajectory(name: str, option: str = "--trajectory") -> str:
     return choice(option, name, TRAJECTORIES)
 

@@ -267,6 +267,8 @@ def main(argv=None):
     unit = len(jax.local_devices()) * args.vector_width  # seeds are split over this process's devices
     batch_size = -(-batch_size // unit) * unit
     compile_s, n_loaded = None, 0
+    k_paths = min(3, args.seeds)
+    paths_s = None  # poses of the first k_paths seeds, kept from their batch for paths_3d.png
     share = [(seeds, n) for i, (seeds, n) in enumerate(montecarlo.batches(args.seed_start, args.seeds, batch_size))
              if i % args.num_processes == args.process_id]  # this process's batches
     bar = tqdm(total=sum(n for _, n in share), unit="seed", disable=args.quiet or not lead, desc="seeds",
@@ -287,6 +289,8 @@ def main(argv=None):
         if compile_s is None:
             compile_s = time.time() - tb
         b = done[lo] = batch_arrays(res, seeds, n, sim.steps, n_bins)
+        if lo == args.seed_start and n >= k_paths:
+            paths_s = res.s[:k_paths].copy()
         to_check = [i for i in range(n) if seeds[i] - args.seed_start < n_check and not b["diverged"][i]]
         if to_check:
             series = {k: getattr(res, k) for k in ("s", "v", "qp_x", "qp_relaxed")}
@@ -331,25 +335,25 @@ def main(argv=None):
                                    "cte_p50_m": q[:, 1], "cte_p95_m": q[:, 2]}),
                      os.path.join(args.out, "cte_time.csv"))
     io.write_json(config, os.path.join(args.out, "config.json"))
-    if args.save_traces > 0 or not args.no_figures:
-        k = min(max(args.save_traces, 3), args.seeds)
+    if args.save_traces > 0 or (not args.no_figures and paths_s is None):  # a resumed first batch has no poses
+        k = min(max(args.save_traces, k_paths), args.seeds)
         tr = jax.tree.map(np.asarray, montecarlo.traces(cfg, dist, base_key, np.arange(args.seed_start,
                                                                                      args.seed_start + k)))
+        paths_s = tr.s[:k_paths]
         if args.save_traces > 0:
             keep = min(args.save_traces, args.seeds)
             io.write_npz(os.path.join(args.out, "traces.npz"), seeds=np.arange(args.seed_start, args.seed_start + keep),
                          **{f: getattr(tr, f)[:keep] for f in closedloop.Trace._fields})
-        if not args.no_figures:
-            from auvjax import plots
+    if not args.no_figures:
+        from auvjax import plots
 
-            nominal = jax.tree.map(np.asarray, closedloop.simulate(sim, FALCON, FALCON,
-                                                                   disturbances.DisturbanceParams()))
-            plots.mc_cte_band(nominal.t, q, nominal.cte, f"{len(ok)} seeds", os.path.join(args.out, "cte_time.png"))
-            plots.mc_histograms(ok, os.path.join(args.out, "cte_hist.png"))
-            ref = np.asarray(jax.vmap(traj)(jnp.asarray(nominal.t)))
-            plots.paths_3d({f"seed {args.seed_start + i}": {"s": tr.s[i]} for i in range(k)}, ref,
-                           f"{args.trajectory}, {args.plant} plant, first {k} seeds",
-                           os.path.join(args.out, "paths_3d.png"))
+        nominal = jax.tree.map(np.asarray, closedloop.simulate(sim, FALCON, FALCON, disturbances.DisturbanceParams()))
+        plots.mc_cte_band(nominal.t, q, nominal.cte, f"{len(ok)} seeds", os.path.join(args.out, "cte_time.png"))
+        plots.mc_histograms(ok, os.path.join(args.out, "cte_hist.png"))
+        ref = np.asarray(jax.vmap(traj)(jnp.asarray(nominal.t)))
+        plots.paths_3d({f"seed {args.seed_start + i}": {"s": paths_s[i]} for i in range(k_paths)}, ref,
+                       f"{args.trajectory}, {args.plant} plant, first {k_paths} seeds",
+                       os.path.join(args.out, "paths_3d.png"))
     store.finish()
 
     pd.set_option("display.width", 160)

@@ -46,6 +46,8 @@ def parse_args(argv=None):
     p.add_argument("--steps", type=int, default=None,
                    help="limit each run to this many steps (smoke test; tables then differ)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--plants", default=",".join(PLANTS),
+                   help="comma-separated plants to run (kinematic, dynamic); the tables hold their rows only")
     p.add_argument("--velocity-limit", type=float, default=2.0,
                    help="bound on |vx|, |vy|, |vz| in the state constraints (31), m/s (the paper: 2)")
     p.add_argument("--controller", default="paper",
@@ -57,6 +59,7 @@ def parse_args(argv=None):
         cli.int_range("--seed", args.seed, 0, 2**63 - 1)
         cli.number("--velocity-limit", args.velocity_limit, lo=0.0, lo_open=True)
         cli.choice("--controller", args.controller, ("paper", "innerloop", "attitude"))
+        args.plants = cli.name_list("--plants", args.plants, PLANTS)
         if args.steps is not None and not 11 <= args.steps <= cli.MAX_STEPS:
             raise cli.UsageError(f"--steps must be an integer from 11 (statistics start at 5 s = step 10) "
                                  f"to {cli.MAX_STEPS}, got {args.steps}")
@@ -107,9 +110,9 @@ def main(argv=None):
     replaced = [*TABLES.values(), "qp_check.csv"] if args.out_state.replace else ()
     runstore.RunStore.open(args.out, TOOL, args.run_options, outputs=replaced)
     t_start = time.time()
-    jobs = [(t, p, "float64") for t in TABLES for p in PLANTS]
+    jobs = [(t, p, "float64") for t in TABLES for p in args.plants]
     if args.check == "all":
-        jobs += [("raster", p, "float32") for p in PLANTS]
+        jobs += [("raster", p, "float32") for p in args.plants]
     rows, checks = {t: [] for t in TABLES}, []
     fig_dir = os.path.join(args.out, "figures")
     for traj_name, plant, dtype in tqdm(jobs, desc="runs", unit="batch"):

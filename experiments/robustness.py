@@ -95,16 +95,6 @@ def build_parser():
     return p
 
 
-def _list(option, text, allowed=None):
-    items = [x.strip() for x in text.split(",") if x.strip()]
-    if not items or len(set(items)) != len(items):
-        raise cli.UsageError(f"{option} must be a comma-separated list without repeats, got {text!r}")
-    if allowed is not None:
-        bad = [x for x in items if x not in allowed]
-        if bad:
-            raise cli.UsageError(f"{option}: unknown {', '.join(map(repr, bad))}; allowed: {', '.join(allowed)}")
-    return items
-
 
 def validate(a):
     """Every check before any work or file (one line on stderr, exit 2); returns (errors, groups, controllers)."""
@@ -112,7 +102,7 @@ def validate(a):
     cli.seed_range(0, a.seeds)
     cli.int_range("--base-seed", a.base_seed, 0, 2**63 - 1)
     errors = []
-    for x in _list("--errors", a.errors):
+    for x in cli.name_list("--errors", a.errors):
         try:
             e = float(x)
         except ValueError:
@@ -122,8 +112,8 @@ def validate(a):
         errors.append(e)
     if len(set(errors)) != len(errors):
         raise cli.UsageError(f"--errors must not repeat a value, got {a.errors!r}")
-    groups = _list("--groups", a.groups, tuple(params.GROUPS))
-    controllers = _list("--controllers", a.controllers, CONTROLLERS)
+    groups = cli.name_list("--groups", a.groups, tuple(params.GROUPS))
+    controllers = cli.name_list("--controllers", a.controllers, CONTROLLERS)
     cli.number("--loss-threshold", a.loss_threshold, lo=0.0, lo_open=True)
     cli.number("--inner-gain", a.inner_gain, lo=0.0, hi=40.0, lo_open=True)  # 2 substeps / T (RK4 stability)
     cli.number("--q-att", a.q_att, lo=0.0)
@@ -143,7 +133,7 @@ def validate(a):
     cli.number("--timing-error", a.timing_error, lo=0.0, hi=0.99)
     if a.mechanism_only and a.timing_only:
         raise cli.UsageError("--mechanism-only and --timing-only: give one of them")
-    items = _list("--mechanism-coefficients", a.mechanism_coefficients)
+    items = cli.name_list("--mechanism-coefficients", a.mechanism_coefficients)
     bad = [x for x in items if x not in params.GROUPS and x not in params.PERTURBABLE]
     if bad:
         raise cli.UsageError(f"--mechanism-coefficients: unknown {', '.join(map(repr, bad))}; groups: "

@@ -12,15 +12,16 @@ COLUMNS = ["trajectory", "disturbance", "plant", "max_m", "min_m", "mean_m",
 
 
 def test_reproduce_paper_smoke(tmp_path):
+    """The kinematic plant only (one compile per table; the dynamic closed loop is test_closedloop's)."""
     out = tmp_path / "res"
     r = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "reproduce_paper.py"),
-                        "--steps", "12", "--no-figures", "--check", "none", "--out", str(out)],
+                        "--steps", "12", "--no-figures", "--check", "none", "--plants", "kinematic", "--out", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     for name, traj in (("table2.csv", "raster"), ("table3.csv", "sinusoid")):
         df = pd.read_csv(out / name)
         assert list(df.columns) == COLUMNS
-        assert len(df) == 8 and set(df.trajectory) == {traj}
+        assert len(df) == 4 and set(df.trajectory) == {traj} and set(df.plant) == {"kinematic"}
         assert set(df.disturbance) == {"none", "random", "current", "wave"}
         assert df[["max_m", "min_m", "mean_m"]].notna().all().all()
     assert not [p for p in os.listdir(out) if p.startswith(".")]  # no temporary files left

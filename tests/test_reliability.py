@@ -225,6 +225,7 @@ BAD_REPRO = [
     (["--steps", "3"], "--steps must be an integer from 11"),
     (["--velocity-limit", "nan"], "--velocity-limit must be a finite number > 0, got nan"),
     (["--check", "some"], "argument --check: invalid choice: 'some'"),
+    (["--plants", "dynamic,fins"], "--plants: unknown 'fins'; allowed: kinematic, dynamic"),
 ]
 
 

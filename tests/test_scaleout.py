@@ -51,17 +51,21 @@ def _free_port():
 
 
 def test_two_processes_write_what_one_process_writes(tmp_path):
+    """The single-process run first, then the two processes: all three compile the same one-device
+    program, so through JAX's persistent cache only the first compiles."""
     script = os.path.join(ROOT, "experiments", "monte_carlo.py")
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
+    env = _env(JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    single = subprocess.run([sys.executable, script, *TINY, "--out", one], capture_output=True, text=True,
+                            timeout=600, env=env)
+    assert single.returncode == 0, single.stderr[-2000:]
     coord = f"127.0.0.1:{_free_port()}"
     procs = [subprocess.Popen([sys.executable, script, *TINY, "--out", two, "--coordinator", coord,
                                "--num-processes", "2", "--process-id", str(i)],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
              for i in range(2)]
-    single = subprocess.run([sys.executable, script, *TINY, "--out", one], capture_output=True, text=True,
-                            timeout=600, env=_env())
     outs = [p.communicate(timeout=600) for p in procs]
-    assert single.returncode == 0, single.stderr[-2000:]
     assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
     for name in ("per_seed.csv", "summary.csv"):
         with open(os.path.join(one, name), "rb") as f1, open(os.path.join(two, name), "rb") as f2:
