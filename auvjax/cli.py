@@ -39,7 +39,7 @@ the option's name):
 - ``seed_range(seed_start, seeds)``: seed indices must fit the 32-bit ``fold_in`` data
 - ``options(args, exclude=OUTPUT_ONLY) -> dict``: the options that define a run (everything but
   where and how outputs are shown: --out, --quiet, --overwrite, --resume, --no-figures,
-  --save-traces, and the process layout --coordinator, --num-processes, --process-id);
+  --save-traces, and the process layout --coordinator, --num-processes, --process-id, --cpu-devices);
   ``defaults(parser) -> dict``
 - ``warn(message)``: an end-of-run warning line on stderr (the run still exits 0)
 - ``check_out(path, tool, options, defaults, overwrite=False, resume=False, option="--out") -> OutState``:
@@ -79,7 +79,7 @@ SEED_SPACE = 2**32  # fold_in folds 32-bit data: seed indices beyond it would re
 # Options that say where and how outputs are shown, or how the work is spread over processes
 # (each process of a multi-process run has its own --process-id), not what is computed.
 OUTPUT_ONLY = ("out", "quiet", "overwrite", "resume", "no_figures", "save_traces", "coordinator", "num_processes",
-               "process_id")
+               "process_id", "cpu_devices")
 
 
 class UsageError(ValueError):
@@ -112,6 +112,23 @@ def add_out_options(parser, default=None, resume=False, help_out="output folder"
         parser.add_argument("--resume", action="store_true",
                             help="continue the killed run in --out from its saved batches (same options only); "
                                  "starts it if --out holds no run")
+
+
+def add_devices_option(parser) -> None:
+    parser.add_argument("--cpu-devices", type=int, default=0,
+                        help="XLA host devices the CPU is split into, the seeds sharded over them (0: one per core; "
+                             "every row is bit-identical for any count)")
+
+
+def use_cpu_devices(n: int) -> int:
+    """Before JAX starts: split the CPU into n XLA host devices (0: one per core) unless XLA_FLAGS
+    already sets a count. A closed-loop batch keeps about one core busy, so seeds sharded over two
+    devices on two cores ran 1.6x faster (README, Performance). Returns the count asked for."""
+    n = n or os.cpu_count() or 1
+    flags = os.environ.get("XLA_FLAGS", "")
+    if n > 1 and "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    return n
 
 
 def int_range(option: str, value: int, lo: int, hi: int) -> int:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 from typing import NamedTuple
 
 import jax
@@ -154,28 +155,47 @@ def _run_batch(cfg: MCConfig, dist, base_key, seeds, fractions=None):
 run_batch = jax.jit(_run_batch, static_argnames=("cfg",))
 
 
-@functools.cache
-def _sharded(cfg: MCConfig, n_devices: int):
+def shard_seeds(fn, n_replicated: int, n_devices: int):
+    """jit(shard_map(fn)) over the first n_devices local devices: fn's first n_replicated arguments
+    are passed whole to every device, the rest (and the outputs) split along their leading axis.
+    Returns (the sharded function, the NamedSharding for its split arguments)."""
     mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()[:n_devices]), ("seeds",))
-    spec = jax.sharding.PartitionSpec("seeds")
-    fn = jax.shard_map(lambda dist, key, seeds: _run_batch(cfg, dist, key, seeds), mesh=mesh,
-                       in_specs=(jax.sharding.PartitionSpec(), jax.sharding.PartitionSpec(), spec),
-                       out_specs=spec, check_vma=False)
-    return jax.jit(fn), jax.sharding.NamedSharding(mesh, spec)
+    rep, spec = jax.sharding.PartitionSpec(), jax.sharding.PartitionSpec("seeds")
+    n_args = len(inspect.signature(fn).parameters)
+    in_specs = tuple(rep if i < n_replicated else spec for i in range(n_args))
+    sharded = jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=spec, check_vma=False)
+    return jax.jit(sharded), jax.sharding.NamedSharding(mesh, spec)
 
 
-def run_batch_sharded(cfg: MCConfig, dist, base_key, seeds, n_devices: int | None = None):
+def devices_for(n_runs: int, unit: int = 1, n_devices: int | None = None) -> int:
+    """The number of local devices a batch of n_runs is split over (1 when it does not divide)."""
+    n_devices = n_devices or len(jax.local_devices())
+    return n_devices if n_devices > 1 and n_runs % (n_devices * unit) == 0 else 1
+
+
+@functools.cache
+def sharded_batch(cfg: MCConfig, n_devices: int, with_fractions: bool = False):
+    """(jit(shard_map(``run_batch``)) over n_devices, the seeds' NamedSharding): called as
+    fn(dist, key, seeds) or, with_fractions, fn(dist, key, fractions, seeds)."""
+    if with_fractions:
+        return shard_seeds(lambda dist, key, fractions, seeds: _run_batch(cfg, dist, key, seeds, fractions), 3,
+                           n_devices)
+    return shard_seeds(lambda dist, key, seeds: _run_batch(cfg, dist, key, seeds), 2, n_devices)
+
+
+def run_batch_sharded(cfg: MCConfig, dist, base_key, seeds, n_devices: int | None = None, fractions=None):
     """``run_batch`` with the seeds split over the local devices (``shard_map``): each device
     runs the same single-seed program on its share, so every seed's row is bit-identical to a
     one-device run. ``len(seeds)`` must be a multiple of n_devices x vector_width."""
     n_devices = n_devices or len(jax.local_devices())
     if n_devices == 1:
-        return run_batch(cfg, dist, base_key, seeds)
+        return run_batch(cfg, dist, base_key, seeds, fractions)
     if len(seeds) % (n_devices * cfg.vector_width):
         raise ValueError(f"batch of {len(seeds)} seeds is not a multiple of {n_devices} devices x "
                          f"vector_width {cfg.vector_width}")
-    fn, sharding = _sharded(cfg, n_devices)
-    return fn(dist, base_key, jax.device_put(jnp.asarray(seeds), sharding))
+    fn, sharding = sharded_batch(cfg, n_devices, fractions is not None)
+    seeds = jax.device_put(jnp.asarray(seeds), sharding)
+    return fn(dist, base_key, seeds) if fractions is None else fn(dist, base_key, fractions, seeds)
 
 
 def batches(seed_start: int, n_seeds: int, batch_size: int):

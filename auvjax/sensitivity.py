@@ -22,6 +22,8 @@ tracking and loss); the lost fraction is reported beside every value and gets it
 
 from __future__ import annotations
 
+import functools
+
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -143,6 +145,21 @@ def _run_many(cfg, dist, base_key, seeds, scales):
 _run_many_jit = jax.jit(_run_many, static_argnames=("cfg",))
 
 
+@functools.cache
+def _run_many_sharded(cfg, n_devices):
+    return montecarlo.shard_seeds(lambda dist, key, seeds, scales: _run_many(cfg, dist, key, seeds, scales), 2,
+                                  n_devices)
+
+
+def _run_many_on_devices(cfg, dist, base_key, seeds, scales):
+    """``_run_many`` with the runs split over the local devices when the batch divides (same rows)."""
+    n_dev = montecarlo.devices_for(seeds.shape[0], cfg.vector_width)
+    if n_dev == 1:
+        return _run_many_jit(cfg, dist, base_key, jnp.asarray(seeds), jnp.asarray(scales))
+    fn, sharding = _run_many_sharded(cfg, n_dev)
+    return fn(dist, base_key, jax.device_put(jnp.asarray(seeds), sharding), jax.device_put(jnp.asarray(scales), sharding))
+
+
 def evaluate(cfg: montecarlo.MCConfig, dist, base_key, seeds, scales, batch_size: int | None = None,
              on_batch: Callable[[int], None] | None = None) -> RunStats:
     """Every row of ``scales`` (points, len(COEFFS)) over every seed: RunStats with axes (points, seeds).
@@ -165,7 +182,7 @@ def evaluate(cfg: montecarlo.MCConfig, dist, base_key, seeds, scales, batch_size
     for lo in range(0, total, batch_size):
         n = min(batch_size, total - lo)
         idx = np.concatenate([np.arange(lo, lo + n), np.full(batch_size - n, lo)])
-        res = _run_many_jit(cfg, dist, base_key, jnp.asarray(all_seeds[idx]), jnp.asarray(all_scales[idx]))
+        res = _run_many_on_devices(cfg, dist, base_key, all_seeds[idx], all_scales[idx])
         parts.append(jax.tree.map(lambda a: np.asarray(a)[:n], res))
         if on_batch is not None:
             on_batch(n)

@@ -40,6 +40,7 @@ versions, device, roofline, check rates, cross-check) and <out>/benchmark.png.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -109,6 +110,7 @@ def build_parser():
     p.add_argument("--repeats", type=int, default=None, help="timed runs per configuration when one is short (3)")
     p.add_argument("--qp-iters", type=int, default=100, help="ADMM iteration budget per warm-started QP")
     p.add_argument("--parts", default=",".join(PARTS), help=f"what to run, comma-separated from {','.join(PARTS)}")
+    cli.add_devices_option(p)
     p.add_argument("--in-process", action="store_true", help="run configurations in this process (no per-config RSS)")
     p.add_argument("--steps", type=int, default=None, help=argparse.SUPPRESS)  # tests: shorter runs
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # internal: one configuration as JSON
@@ -132,6 +134,7 @@ def validate(a):
     a.seeds_vals = _ints("--seeds-list", a.seeds_list, 1, 1_000_000)
     a.batch_vals = _ints("--batch-sizes", a.batch_sizes, 1, cli.MAX_BATCH)
     cli.int_range("--batch-size", a.batch_size, 1, cli.MAX_BATCH)
+    cli.int_range("--cpu-devices", a.cpu_devices, 0, 256)
     cli.int_range("--sweep-seeds", a.sweep_seeds, 1, 1_000_000)
     cli.int_range("--loop-seeds", a.loop_seeds, 0, 10_000)
     cli.int_range("--check-seeds", a.check_seeds, 0, 10_000)
@@ -213,18 +216,26 @@ def run_config(spec: dict) -> dict:
     sim = _sim(plant, dtype, spec["steps"], spec["qp_iters"])
     # a zero error on one coefficient: the plant stays nominal (scale exactly 1.0), and the per-seed
     # scales are (1,) not (0,), which lax.map(batch_size > 1) cannot reshape (montecarlo, jax 0.10)
-    cfg = montecarlo.MCConfig(sim=sim, vector_width=bs, param_error=(("X_vx", 0.0),))
+    # seeds split over the CPU's host devices (cli.use_cpu_devices) when the batch divides; the
+    # share of each device is one vmap (vector_width)
+    n_dev = montecarlo.devices_for(bs, 1, spec.get("cpu_devices", 1))
+    cfg = montecarlo.MCConfig(sim=sim, vector_width=bs // n_dev, param_error=(("X_vx", 0.0),))
     dist, key = disturbances.parse("random"), jax.random.key(0)
     batches = list(montecarlo.batches(0, seeds, bs))
+    if n_dev > 1:
+        fn, sharding = montecarlo.sharded_batch(cfg, n_dev)
+        put = lambda sd: jax.device_put(jnp.asarray(sd), sharding)  # noqa: E731
+    else:
+        fn, put = functools.partial(montecarlo.run_batch, cfg), jnp.asarray
     t0 = time.perf_counter()
-    compiled = montecarlo.run_batch.lower(cfg, dist, key, jnp.asarray(batches[0][0])).compile()
+    compiled = jax.jit(fn).lower(dist, key, put(batches[0][0])).compile()
     compile_s = time.perf_counter() - t0
-    first = jax.block_until_ready(compiled(dist, key, jnp.asarray(batches[0][0])))  # warm-up, kept for checks
+    first = jax.block_until_ready(compiled(dist, key, put(batches[0][0])))  # warm-up, kept for checks
     walls = []
     for r in range(spec["repeats"]):
         t0 = time.perf_counter()
         for sd, _ in batches:
-            jax.block_until_ready(compiled(dist, key, jnp.asarray(sd)))
+            jax.block_until_ready(compiled(dist, key, put(sd)))
         walls.append(time.perf_counter() - t0)
         if walls[0] >= 5.0:
             break
@@ -407,6 +418,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     with cli.usage_errors(parser):
         validate(args)
+    if args.device == "cpu":
+        cli.use_cpu_devices(args.cpu_devices)
     jax = _setup_jax(args.device)
     if jax is None:
         print(f"{parser.prog}: error: --device gpu: jax has no GPU backend here", file=sys.stderr)
@@ -432,7 +445,9 @@ def main(argv=None):
         print(f"loop: {rates}", flush=True)
 
     specs = []
-    base = dict(steps=args.steps, qp_iters=args.qp_iters, repeats=args.repeats, check_seeds=args.check_seeds)
+    n_dev = len(jax.local_devices()) if args.device == "cpu" else 1
+    base = dict(steps=args.steps, qp_iters=args.qp_iters, repeats=args.repeats, check_seeds=args.check_seeds,
+                cpu_devices=n_dev)
     for plant in args.plant_list:
         for dt in args.dtype_list:
             if "auvjax" in parts:

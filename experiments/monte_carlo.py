@@ -71,6 +71,7 @@ def build_parser():
                         "bit-identical across batchings and was fastest on the 2-core CPU")
     p.add_argument("--save-traces", type=int, default=0, help="keep full time series of the first K seeds (traces.npz)")
     p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole trajectory)")
+    cli.add_devices_option(p)
     cli.add_out_options(p, resume=True,
                         help_out="output folder (default: results/monte_carlo/<trajectory>_<disturbance>_<plant>_"
                                  "..._<seeds>); each finished batch is saved in <out>/batches/ until the run ends")
@@ -90,6 +91,7 @@ def validate(a):
     cli.seed_range(a.seed_start, a.seeds)
     cli.int_range("--base-seed", a.base_seed, 0, 2**63 - 1)
     cli.int_range("--batch-size", a.batch_size, 1, cli.MAX_BATCH)
+    cli.int_range("--cpu-devices", a.cpu_devices, 0, 256)
     cli.int_range("--qp-iters", a.qp_iters, 1, cli.MAX_QP_ITERS)
     if a.vector_width < 1 or a.batch_size % a.vector_width:
         raise cli.UsageError(f"--vector-width must be a positive divisor of --batch-size ({a.batch_size}), "
@@ -211,6 +213,7 @@ def main(argv=None):
         options = cli.options(args)
         out_state = cli.check_out(args.out, TOOL, options, cli.defaults(parser), overwrite=args.overwrite,
                                   resume=args.resume)
+    cli.use_cpu_devices(args.cpu_devices)
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -322,7 +325,7 @@ def main(argv=None):
     config = dict(options=vars(args), param_error=dict(perr), git_commit=cli.git_commit(),
                   versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
                                 proxsuite=getattr(proxsuite, "__version__", "unknown"), pandas=pd.__version__),
-                  device=str(jax.devices()[0]), wall_s=wall, first_batch_s_incl_compile=compile_s,
+                  device=str(jax.devices()[0]), n_local_devices=len(jax.local_devices()), wall_s=wall, first_batch_s_incl_compile=compile_s,
                   seeds_per_s=args.seeds / wall, batches_resumed=n_loaded, n_diverged=n_div, n_lost=n_lost,
                   qp_check=qp_check,
                   ci_method="normal approximation: mean +- 1.959964 std / sqrt(n), lost seeds excluded")

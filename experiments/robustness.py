@@ -88,6 +88,7 @@ def build_parser():
     p.add_argument("--timing-error", type=float, default=0.0,
                    help="--timing-only plant: uniform error of this size on every coefficient (group 'all'), "
                         "seed r's draw in repeat r")
+    cli.add_devices_option(p)
     cli.add_out_options(p, default=os.path.join("results", "robustness"), resume=True,
                         help_out="output folder; finished batches are kept in <out>/batches/ until the run ends")
     p.add_argument("--no-figures", action="store_true", help="skip margin.png")
@@ -127,6 +128,7 @@ def validate(a):
         raise cli.UsageError(f"--steps must be an integer from 11 (statistics start at 5 s = step 10) "
                              f"to {cli.MAX_STEPS}, got {a.steps}")
     cli.int_range("--batch-size", a.batch_size, 1, cli.MAX_BATCH)
+    cli.int_range("--cpu-devices", a.cpu_devices, 0, 256)
     cli.count_or_all("--check", a.check)
     cli.number("--mechanism-scale", a.mechanism_scale, lo=0.0, hi=10.0, lo_open=True)
     cli.int_range("--timing-repeats", a.timing_repeats, 1, 1000)
@@ -242,6 +244,7 @@ def main(argv=None):
         options = cli.options(args)
         out_state = cli.check_out(args.out, TOOL, options, cli.defaults(parser), overwrite=args.overwrite,
                                   resume=args.resume)
+    cli.use_cpu_devices(args.cpu_devices)
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -288,7 +291,9 @@ def main(argv=None):
                 b = store.load(idx) if idx in saved else None
                 if b is None or not np.array_equal(b.get("seed"), seeds[:n]):
                     tb = time.time()
-                    res = jax.tree.map(np.asarray, montecarlo.run_batch(cfg, dist, base_key, jnp.asarray(seeds), fr))
+                    n_dev = montecarlo.devices_for(len(seeds), cfg.vector_width)
+                    res = jax.tree.map(np.asarray, montecarlo.run_batch_sharded(cfg, dist, base_key, jnp.asarray(seeds),
+                                                                                n_dev, fr))
                     dt = time.time() - tb
                     if first_s is None:
                         first_s = dt

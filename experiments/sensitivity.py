@@ -70,6 +70,7 @@ def _common(p, cmd):
                        "grad": "2 runs per coefficient, the number of finite-difference points"}[cmd] + ")")
     p.add_argument("--vector-width", type=int, default=1,
                    help="runs vmapped together inside a batch (must divide the batch); 1 was fastest on CPU")
+    cli.add_devices_option(p)
     p.add_argument("--out", default=os.path.join("results", "sensitivity"),
                    help="output folder (the three subcommands write different files into it)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -130,6 +131,7 @@ def validate(p, a):
         if a.steps is not None:
             cli.int_range("--steps", a.steps, 11, cli.MAX_STEPS)  # statistics start at 5 s = step 10
         cli.int_range("--batch-size", a.batch_size, 0, cli.MAX_BATCH)
+        cli.int_range("--cpu-devices", a.cpu_devices, 0, 256)
         cli.int_range("--vector-width", a.vector_width, 1, cli.MAX_BATCH)
         if a.batch_size and a.batch_size % a.vector_width:
             raise cli.UsageError(f"--vector-width must divide --batch-size ({a.batch_size}), got {a.vector_width}")
@@ -190,6 +192,7 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     prm = validate(parser, args)
+    cli.use_cpu_devices(args.cpu_devices)
 
     import dataclasses
     from importlib.metadata import version

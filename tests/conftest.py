@@ -4,3 +4,6 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+# Start the backend now: an in-process CLI run (cli.use_cpu_devices) then cannot change this process's
+# device count; the suite's in-process code runs on one device, the CLI subprocesses on one per core.
+jax.devices()
