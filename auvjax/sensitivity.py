@@ -23,7 +23,6 @@ tracking and loss); the lost fraction is reported beside every value and gets it
 from __future__ import annotations
 
 import functools
-
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -157,7 +156,8 @@ def _run_many_on_devices(cfg, dist, base_key, seeds, scales):
     if n_dev == 1:
         return _run_many_jit(cfg, dist, base_key, jnp.asarray(seeds), jnp.asarray(scales))
     fn, sharding = _run_many_sharded(cfg, n_dev)
-    return fn(dist, base_key, jax.device_put(jnp.asarray(seeds), sharding), jax.device_put(jnp.asarray(scales), sharding))
+    put = lambda a: jax.device_put(jnp.asarray(a), sharding)  # noqa: E731
+    return fn(dist, base_key, put(seeds), put(scales))
 
 
 def evaluate(cfg: montecarlo.MCConfig, dist, base_key, seeds, scales, batch_size: int | None = None,

@@ -325,7 +325,8 @@ def main(argv=None):
     config = dict(options=vars(args), param_error=dict(perr), git_commit=cli.git_commit(),
                   versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
                                 proxsuite=getattr(proxsuite, "__version__", "unknown"), pandas=pd.__version__),
-                  device=str(jax.devices()[0]), n_local_devices=len(jax.local_devices()), wall_s=wall, first_batch_s_incl_compile=compile_s,
+                  device=str(jax.devices()[0]), n_local_devices=len(jax.local_devices()), wall_s=wall,
+                  first_batch_s_incl_compile=compile_s,
                   seeds_per_s=args.seeds / wall, batches_resumed=n_loaded, n_diverged=n_div, n_lost=n_lost,
                   qp_check=qp_check,
                   ci_method="normal approximation: mean +- 1.959964 std / sqrt(n), lost seeds excluded")
