@@ -112,6 +112,7 @@ def _run_mc_inprocess(capsys, argv):
 BAD_MC_INPROCESS = [
     (["--seeds", "-5"], "--seeds must be an integer from 1 to 10000000, got -5"),
     (["--seeds", "20000000"], "--seeds must be an integer from 1 to 10000000, got 20000000"),
+    (["--cpu-devices", "-1"], "--cpu-devices must be an integer from 0 to 256, got -1"),
     (["--batch-size", "0"], "--batch-size must be an integer from 1 to 65536, got 0"),
     (["--qp-iters", "1000000"], "--qp-iters must be an integer from 1 to 100000, got 1000000"),
     (["--seed-start", "-1"], "--seed-start must be an integer from 0 to 4294967295, got -1"),
