@@ -214,6 +214,7 @@ def main(argv=None):
         out_state = cli.check_out(args.out, TOOL, options, cli.defaults(parser), overwrite=args.overwrite,
                                   resume=args.resume)
     cli.use_cpu_devices(args.cpu_devices)
+    commit = cli.git_commit()  # the code this run starts with (HEAD may move while it runs)
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -322,7 +323,7 @@ def main(argv=None):
                     p99_err=float(np.quantile(errs, 0.99)) if errs.size else None,
                     n_over_tolerance=int((errs > tol).sum()))
     n_div, n_lost = int(per_seed.diverged.sum()), int(per_seed.lost.sum())
-    config = dict(options=vars(args), param_error=dict(perr), git_commit=cli.git_commit(),
+    config = dict(options=vars(args), param_error=dict(perr), git_commit=commit,
                   versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
                                 proxsuite=getattr(proxsuite, "__version__", "unknown"), pandas=pd.__version__),
                   device=str(jax.devices()[0]), n_local_devices=len(jax.local_devices()), wall_s=wall,

@@ -245,6 +245,7 @@ def main(argv=None):
         out_state = cli.check_out(args.out, TOOL, options, cli.defaults(parser), overwrite=args.overwrite,
                                   resume=args.resume)
     cli.use_cpu_devices(args.cpu_devices)
+    commit = cli.git_commit()  # the code this run starts with (HEAD may move while it runs)
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -333,7 +334,7 @@ def main(argv=None):
     checks = pd.DataFrame(checks)
     n_qps = int(checks.n_qps.sum()) if len(checks) else 0
     config = dict(
-        options=options, git_commit=cli.git_commit(), wall_s=wall, timing=timing,
+        options=options, git_commit=commit, wall_s=wall, timing=timing,
         n_runs=len(controllers) * len(runs) * args.seeds,
         interval="Wilson score interval, 95 % (z = 1.959964), of the lost fraction k / n",
         loss=f"cross-track error > {args.loss_threshold} m at any step with t >= 5 s, or state outside the envelope "

@@ -193,6 +193,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     prm = validate(parser, args)
     cli.use_cpu_devices(args.cpu_devices)
+    commit = cli.git_commit()  # the code this run starts with (HEAD may move while it runs)
 
     import dataclasses
     from importlib.metadata import version
@@ -305,7 +306,7 @@ def main(argv=None):
         for name, fn, data in figures:
             getattr(plots, fn)(data, os.path.join(out, name))
 
-    config = dict(options=vars(args), git_commit=cli.git_commit(), wall_s=wall, loss_threshold_m=threshold,
+    config = dict(options=vars(args), git_commit=commit, wall_s=wall, loss_threshold_m=threshold,
                   output="J = mean over seeds of the per-seed mean cross-track error after 5 s, a lost seed "
                          "counted as the loss threshold; sobol and grad normalised: log J",
                   versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
