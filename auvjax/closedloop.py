@@ -34,6 +34,17 @@ class SimConfig:
     over the period, K = ``inner_gain`` (1/s); the MPC's v(k-1) is the previous command.
     "attitude": "innerloop" plus ``mpc.AttitudeCost`` (weights ``q_att`` on roll, pitch and
     yaw - initial heading, ``q_rate`` on the angular rates, over the horizon).
+
+    stop_lost_m: 0 (the default) simulates every step. A positive value simulates in chunks of
+    ``stop_chunk`` steps (the same ``lax.scan`` of ``step`` inside a ``lax.while_loop``) and skips
+    the chunks after the one holding the run's first off-track step (``metrics.off_track`` with
+    this threshold: where it lost the path). Skipped steps record the last simulated pose, held,
+    its cross-track error against the moving reference, zero inputs and forces, and converged
+    QPs. The loss and its time are those of the full run, and a run that keeps the path is bit
+    for bit the full run (tests/test_sensitivity.py); the other statistics of a lost run are not
+    the full run's. For designs that count a lost run as the threshold (``sensitivity``): a lost
+    run of the paper controller costs about 10x a tracked one to the end. Under ``vmap`` the
+    loop runs until every lane is lost.
     """
 
     mpc: MPCConfig = PAPER_MPC
@@ -50,8 +61,14 @@ class SimConfig:
     inner_gain: float = 10.0  # K, 1/s: inner velocity loop of "innerloop" and "attitude"
     q_att: float = 1.0  # "attitude": weight on predicted roll, pitch, yaw - yaw(0), 1/rad^2
     q_rate: float = 1.0  # "attitude": weight on predicted angular rates, s^2/rad^2
+    stop_lost_m: float = 0.0  # > 0: skip the rest of a run once it lost the path (see above)
+    stop_chunk: int = 20  # steps simulated between two checks of stop_lost_m
 
     def __post_init__(self):
+        if not self.stop_lost_m >= 0.0:
+            raise ValueError(f"stop_lost_m must be >= 0 (0: never stop), got {self.stop_lost_m!r}")
+        if self.stop_chunk < 1:
+            raise ValueError(f"stop_chunk must be a positive int, got {self.stop_chunk!r}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
         # RK4's real-axis stability limit is 2.78; the inner loop's pole is -K per sub-step h
@@ -194,8 +211,42 @@ def _simulate(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
     def body(carry, k):
         return step(cfg, plant_p, nominal_p, dist, key, carry, k)
 
-    _, trace = jax.lax.scan(body, initial_carry(cfg), jnp.arange(cfg.steps))
-    return trace
+    if cfg.stop_lost_m == 0.0:
+        _, trace = jax.lax.scan(body, initial_carry(cfg), jnp.arange(cfg.steps))
+        return trace
+
+    # chunks of steps: the same scan of ``step`` inside a while loop that ends once the run is lost
+    n, w = cfg.steps, cfg.stop_chunk
+    n_chunks = -(-n // w)
+    ks = jnp.arange(n_chunks * w).reshape(n_chunks, w)
+    c0 = initial_carry(cfg)
+    tmpl = jax.eval_shape(lambda: body(c0, ks[0, 0]))[1]
+    buf = jax.tree.map(lambda a: jnp.zeros((n_chunks, w) + a.shape, a.dtype), tmpl)
+
+    def chunk(state):
+        i, c, _, buf = state
+        c, tr = jax.lax.scan(body, c, ks[i])
+        lost = jnp.any(metrics.off_track(tr.t, tr.s, tr.cte, cfg.stop_lost_m) & (ks[i] < n))
+        buf = jax.tree.map(lambda b, a: b.at[i].set(a), buf, tr)
+        return i + 1, c, lost, buf
+
+    i, c, _, buf = jax.lax.while_loop(lambda st: (st[0] < n_chunks) & ~st[2], chunk,
+                                      (jnp.zeros((), jnp.int32), c0, jnp.zeros((), bool), buf))
+    held = jax.vmap(jax.vmap(lambda k: _held(cfg, c, k, tmpl)))(ks)  # skipped chunks: the last pose held
+    skipped = jnp.arange(n_chunks) >= i
+    buf = jax.tree.map(lambda b, h: jnp.where(skipped.reshape((-1,) + (1,) * (b.ndim - 1)), h, b), buf, held)
+    return jax.tree.map(lambda b: b.reshape((n_chunks * w,) + b.shape[2:])[:n], buf)
+
+
+def _held(cfg: SimConfig, c: Carry, k, tmpl: Trace) -> Trace:
+    """The record of a skipped step k of a stopped run (``SimConfig.stop_lost_m``): the held pose c.s
+    and its error against the moving reference; zeros where ``step`` records inputs, forces and QP
+    data; QPs converged."""
+    zeros = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), tmpl)
+    t = k.astype(c.s.dtype) * cfg.mpc.T
+    pd = cfg.trajectory(t)
+    return zeros._replace(t=t, s=c.s, v=c.v, pd=pd, cte=metrics.cross_track_error(c.s[:3], pd), v_cmd=c.v_cmd,
+                          qp_converged=jnp.ones_like(zeros.qp_converged), v_prev=c.v)
 
 
 _simulate_jit = jax.jit(_simulate, static_argnames=("cfg",))

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
 
 T_SKIP = 5.0  # s: Tables 2 and 3 report the error "after 5 seconds"
+# A run is outside the sane envelope when its state is non-finite or leaves these bounds.
+ENVELOPE_CTE_M = 1e3
+ENVELOPE_PITCH = 0.5 * math.pi - 1e-3
 
 
 def cross_track_error(p, pd):
@@ -33,3 +37,15 @@ def stats(cte, t, t_skip: float = T_SKIP) -> CTEStats:
         rms=jnp.sqrt(jnp.sum(jnp.where(keep, cte**2, 0.0)) / n),
         final=cte[-1],
     )
+
+
+def outside_envelope(s, cte):
+    """Per step (leading axes free): non-finite pose or error, |pitch| near pi/2, or error above 1 km."""
+    finite = jnp.all(jnp.isfinite(s), axis=-1) & jnp.isfinite(cte)
+    return ~finite | ~(jnp.abs(s[..., 4]) < ENVELOPE_PITCH) | ~(cte < ENVELOPE_CTE_M)
+
+
+def off_track(t, s, cte, threshold_m):
+    """Per step: outside the envelope, or at t >= T_SKIP a cross-track error above threshold_m
+    (a NaN error counts). A run's first such step is where it lost the path."""
+    return outside_envelope(s, cte) | ((t >= T_SKIP) & ~(cte <= threshold_m))

@@ -28,8 +28,7 @@ from auvjax.params import FALCON, GROUPS, PERTURBABLE, VehicleParams, parse_para
 # Per-step histogram of the cross-track error: log-spaced bin edges (m).
 HIST_EDGES = np.concatenate([[0.0], np.logspace(-6, 3, 181)])
 # A seed "diverged" when its state is non-finite or leaves this envelope.
-ENVELOPE_CTE_M = 1e3
-ENVELOPE_PITCH = 0.5 * np.pi - 1e-3
+ENVELOPE_CTE_M, ENVELOPE_PITCH = metrics.ENVELOPE_CTE_M, metrics.ENVELOPE_PITCH
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,9 +108,7 @@ class SeedResult(NamedTuple):
 def loss(tr: closedloop.Trace, threshold_m: float):
     """(lost, time_to_loss_s) of one run: the first step with t >= ``metrics.T_SKIP`` and a
     cross-track error above ``threshold_m``, or any step outside the sane envelope."""
-    finite = jnp.all(jnp.isfinite(tr.s), axis=-1) & jnp.isfinite(tr.cte)
-    outside = ~finite | ~(jnp.abs(tr.s[:, 4]) < ENVELOPE_PITCH) | ~(tr.cte < ENVELOPE_CTE_M)
-    bad = outside | ((tr.t >= metrics.T_SKIP) & ~(tr.cte <= threshold_m))
+    bad = metrics.off_track(tr.t, tr.s, tr.cte, threshold_m)
     lost = jnp.any(bad)
     return lost, jnp.where(lost, tr.t[jnp.argmax(bad)], jnp.nan)
 

@@ -70,6 +70,11 @@ def _common(p, cmd):
                        "grad": "2 runs per coefficient, the number of finite-difference points"}[cmd] + ")")
     p.add_argument("--vector-width", type=int, default=1,
                    help="runs vmapped together inside a batch (must divide the batch); 1 was fastest on CPU")
+    if cmd != "grad":
+        p.add_argument("--full-runs", action="store_true",
+                       help="simulate a run to its end after it lost the path (default: skip the rest once "
+                            "lost, closedloop.SimConfig.stop_lost_m; a lost run counts as the threshold either way, "
+                            "and 'diverged' then counts only divergence by the time of the loss)")
     cli.add_devices_option(p)
     p.add_argument("--out", default=os.path.join("results", "sensitivity"),
                    help="output folder (the three subcommands write different files into it)")
@@ -210,6 +215,8 @@ def main(argv=None):
 
     sim_kw = dict(trajectory=trajectories.get(args.trajectory), plant=args.plant, dtype=args.dtype,
                   n_steps=args.steps, qp=qp.Settings(iters=args.qp_iters))
+    if not getattr(args, "full_runs", True):  # oat, sobol: skip the rest of a lost run (its J is the threshold)
+        sim_kw["stop_lost_m"] = args.loss_threshold
     if "controller" in {f.name for f in dataclasses.fields(closedloop.SimConfig)}:
         sim_kw["controller"] = args.controller
     mc_kw = dict(sim=closedloop.SimConfig(**sim_kw), vector_width=args.vector_width)

@@ -5,6 +5,7 @@ Every closed-loop call here uses one static configuration and one batch shape (`
 so the evaluation and the jacfwd program compile once each and the in-process CLI runs reuse them.
 """
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -74,6 +75,25 @@ def test_oat_at_scale_one_equals_the_nominal_monte_carlo_run():
     assert (nominal.lost_fraction == 0).all() and (nominal.n_seeds == 2).all()
     half = 1.959964 * mc.cte_mean.std(ddof=1) / np.sqrt(2)
     np.testing.assert_allclose(nominal.cte_mean_ci95_low, mc.cte_mean.mean() - half, rtol=1e-14)
+
+
+def test_stopping_lost_runs_keeps_loss_and_tracked_runs_bit_for_bit():
+    """``SimConfig.stop_lost_m`` (what oat and sobol use) skips a run's chunks after the one where it
+    lost the path: the lost flags are the full runs', a run that keeps the path is the full run
+    bit for bit (the same scan of ``step``, chunked), and a lost run skips its QPs. Chunks of 4 steps
+    here: a -50 % X_dvx error loses the path at 5 s (step 10, chunk 2), so chunk 3 is skipped."""
+    seeds = np.arange(2)
+    design = sensitivity.oat_design(sensitivity.parameters("X_dvx", expand_groups=False), [0.5, 1.0, 1.5])
+    full = sensitivity.evaluate(CFG, DIST, KEY, seeds, design, BATCH)
+    sim = dataclasses.replace(SIM, stop_lost_m=5.0, stop_chunk=4)
+    stop = sensitivity.evaluate(montecarlo.MCConfig(sim=sim), DIST, KEY, seeds, design, BATCH)
+    assert full.lost[0].all() and not full.lost[1].any()  # both kinds of run are exercised
+    np.testing.assert_array_equal(stop.lost, full.lost)
+    ok = ~full.lost
+    for f in ("cte_mean", "cte_max", "not_converged_steps", "relaxed_steps"):
+        np.testing.assert_array_equal(getattr(stop, f)[ok], getattr(full, f)[ok], err_msg=f)
+    # a stopped run records its skipped QPs as converged: fewer non-converged steps than the full run
+    assert (stop.not_converged_steps[0] < full.not_converged_steps[0]).all()
 
 
 def ishigami(X, a=7.0, b=0.1):
