@@ -29,7 +29,7 @@ BIG = 1e20  # ProxSuite's stand-in for an infinite bound
 
 class CheckResult(NamedTuple):
     err_inf: float  # ||x_jax - x_ref||_inf
-    obj_gap: float  # objective(x_jax) - objective(x_ref)
+    obj_gap: float  # objective(x_jax) - objective(x_ref) (``objectives``)
     max_violation: float  # largest violation of the hard constraints by x_jax
     ref_status: str  # ProxSuite's status
     ref_iters: int
@@ -40,18 +40,19 @@ def _fin(a):
     return np.clip(np.asarray(a, dtype=np.float64), -BIG, BIG)
 
 
-def objective(H, f, C, l, u, x, penalty=np.inf):
-    val = 0.5 * x @ H @ x + f @ x
-    if np.isfinite(penalty):
-        Cx = C @ x
-        val += penalty * np.sum(np.maximum(l - Cx, 0) + np.maximum(Cx - u, 0))
-    return float(val)
+def objectives(H, f, C, l, u, x, penalty):
+    """1/2 x'Hx + f'x, plus penalty * (l1 violation of l <= Cx <= u) where penalty (B,) is finite; batched."""
+    val = 0.5 * np.einsum("bi,bij,bj->b", x, H, x) + np.einsum("bi,bi->b", f, x)
+    Cx = np.einsum("bij,bj->bi", C, x)
+    pen = np.sum(np.maximum(l - Cx, 0) + np.maximum(Cx - u, 0), axis=1)
+    return val + np.where(np.isfinite(penalty), penalty, 0.0) * pen
 
 
-def violation(C, l, u, lb, ub, x):
-    Cx = C @ x
+def violations(C, l, u, lb, ub, x):
+    """Largest violation of l <= Cx <= u and lb <= x <= ub per QP (0 when feasible); batched."""
+    Cx = np.einsum("bij,bj->bi", C, x)
     parts = [np.maximum(l - Cx, 0), np.maximum(Cx - u, 0), np.maximum(lb - x, 0), np.maximum(x - ub, 0)]
-    return float(max(np.max(p, initial=0.0) for p in parts))
+    return np.maximum(np.max(np.concatenate(parts, axis=1), axis=1, initial=0.0), 0.0)
 
 
 def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_iter=1000):
@@ -78,22 +79,42 @@ def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_ite
     if x0 is None:
         return _solve(H, f, Cfull, lo, hi, None, eps, max_iter)
     x0 = np.asarray(x0, dtype=np.float64)
-    return _solve(H, f, Cfull, lo, hi, x0, eps, max_iter, z0=active_duals(H, f, Cfull, lo, hi, x0), scale=False)
+    z0 = active_duals(*(np.asarray(a, dtype=np.float64)[None] for a in (H, f, C, l, u, lb, ub, x0)))[0]
+    return _solve(H, f, Cfull, lo, hi, x0, eps, max_iter, z0=z0, scale=False)
 
 
-def active_duals(H, f, C, lo, hi, x, tol=1e-9):
-    """Multipliers z (ProxSuite's sign: z >= 0 at an upper bound, <= 0 at a lower one) of the rows
-    x meets within tol * max(1, |bound|), by least squares on H x + f + C'z = 0; zero elsewhere."""
-    r = C @ x
-    at_lo = np.abs(r - lo) <= tol * np.maximum(1.0, np.abs(lo))
-    at_hi = np.abs(r - hi) <= tol * np.maximum(1.0, np.abs(hi))
-    act = at_lo | at_hi
-    z = np.zeros(C.shape[0])
-    if act.any():
-        z[act] = np.linalg.lstsq(C[act].T, -(H @ x + f), rcond=None)[0]
-    z[at_hi & ~at_lo] = np.maximum(z[at_hi & ~at_lo], 0.0)
-    z[at_lo & ~at_hi] = np.minimum(z[at_lo & ~at_hi], 0.0)
-    return z
+def active_duals(H, f, C, l, u, lb, ub, x, tol=1e-9):
+    """Multipliers (B, m + n) of the rows [C; I] (ProxSuite's sign: >= 0 at an upper bound, <= 0
+    at a lower one) that x (B, n) meets within tol * max(1, |bound|), zero elsewhere; batched.
+
+    Least squares on stationarity H x + f + C'z_c + z_b = 0 over the active rows, using the box's
+    structure: the box multipliers z_b of the components at a bound take up whatever the other
+    terms leave there, so only the free components constrain the active general rows' z_c (a
+    small least-squares problem, for the QPs that have such rows), and z_b = -(g + C'z_c) on the
+    bound components. Then each multiplier is clipped to the sign its side allows.
+    """
+    g = np.einsum("bij,bj->bi", H, x) + f
+    Cx = np.einsum("bij,bj->bi", C, x)
+
+    def sides(r, lo, hi):
+        lo, hi = _fin(lo), _fin(hi)
+        at_lo = np.abs(r - lo) <= tol * np.maximum(1.0, np.abs(lo))
+        at_hi = np.abs(r - hi) <= tol * np.maximum(1.0, np.abs(hi))
+        return at_lo, at_hi
+
+    lo_c, hi_c = sides(Cx, l, u)
+    lo_b, hi_b = sides(x, lb, ub)
+    act_c, act_b = lo_c | hi_c, lo_b | hi_b
+    z_c = np.zeros(Cx.shape)
+    for i in np.flatnonzero(act_c.any(axis=1)):
+        free = ~act_b[i]
+        if free.any():
+            z_c[i, act_c[i]] = np.linalg.lstsq(C[i][act_c[i]][:, free].T, -g[i, free], rcond=None)[0]
+    z_b = np.where(act_b, -(g + np.einsum("bji,bj->bi", C, z_c)), 0.0)
+    z = np.concatenate([z_c, z_b], axis=1)
+    at_lo, at_hi = np.concatenate([lo_c, lo_b], axis=1), np.concatenate([hi_c, hi_b], axis=1)
+    z = np.where(at_hi & ~at_lo, np.maximum(z, 0.0), z)
+    return np.where(at_lo & ~at_hi, np.minimum(z, 0.0), z)
 
 
 def _solve(H, f, C, lo, hi, x0, eps, max_iter, z0=None, scale=True):
@@ -116,44 +137,62 @@ def _solve(H, f, C, lo, hi, x0, eps, max_iter, z0=None, scale=True):
 
 def check(H, f, C, l, u, lb, ub, x_jax, relaxed=False, penalty=np.inf, eps=1e-12) -> CheckResult:
     """Compare one JAX solution with ProxSuite's solution of exactly the same QP."""
-    H, f, C, l, u, lb, ub, x_jax = (np.asarray(a, dtype=np.float64) for a in (H, f, C, l, u, lb, ub, x_jax))
-    pen = penalty if relaxed else np.inf
-    x_ref, status, iters = reference(H, f, C, l, u, lb, ub, penalty=pen, x0=x_jax, eps=eps)
-    if status != "PROXQP_SOLVED":
-        # ProxSuite 0.8 sometimes reports PRIMAL_INFEASIBLE from a primal-only warm start
-        # of a feasible QP; a cold solve settles it.
-        x_ref, status, it2 = reference(H, f, C, l, u, lb, ub, penalty=pen, x0=None, eps=eps)
-        iters += it2
-    return CheckResult(
-        err_inf=float(np.max(np.abs(x_jax - x_ref))),
-        obj_gap=objective(H, f, C, l, u, x_jax, pen) - objective(H, f, C, l, u, x_ref, pen),
-        max_violation=violation(C, l, u, lb, ub, x_jax),
-        ref_status=status,
-        ref_iters=iters,
-        x_ref=x_ref,
-    )
+    qp = [np.asarray(a, dtype=np.float64)[None] for a in (H, f, C, l, u, lb, ub)]
+    r = _check_batch(qp, np.asarray(x_jax, dtype=np.float64)[None], np.array([bool(relaxed)]), penalty, eps, 1)
+    return CheckResult(float(r["err_inf"][0]), float(r["obj_gap"][0]), float(r["max_violation"][0]),
+                       r["ref_status"][0], int(r["ref_iters"][0]), r["x_ref"][0])
 
 
-def check_many(qps, x, relaxed, penalty=np.inf, eps=1e-12, threads: int = 2) -> dict:
+def check_many(qps, x, relaxed, penalty=np.inf, eps=1e-12, threads: int = 1) -> dict:
     """Check a batch of QPs (arrays with a leading axis, as exported from a JAX run).
 
-    ProxSuite releases the GIL, so a thread pool runs the solves in parallel. Returns arrays
-    ``err_inf``, ``obj_gap``, ``max_violation`` and the list ``ref_status``.
+    The NumPy work (the rows [C; I], the warm-start multipliers, errors, objectives and
+    violations) is done once for the batch, then one ProxSuite solve per QP. ProxSuite 0.8's
+    Python binding holds the GIL while it solves: on 440 QPs of a raster seed a second thread
+    gave 4,476 solves/s against 4,729 in one thread, and ``threads`` > 1 (a thread pool) is slower
+    end to end (2,900 QPs/s against 3,000-3,300). Returns arrays ``err_inf``, ``obj_gap``,
+    ``max_violation``, ``ref_iters``, ``x_ref`` and the list ``ref_status``.
     """
+    arrays = [np.asarray(a, dtype=np.float64) for a in qps]
+    return _check_batch(arrays, np.asarray(x, dtype=np.float64), np.asarray(relaxed, dtype=bool), penalty, eps,
+                        threads)
+
+
+def _check_batch(qps, x, relaxed, penalty, eps, threads) -> dict:
     from concurrent.futures import ThreadPoolExecutor
 
-    arrays = [np.asarray(a, dtype=np.float64) for a in qps]
-    x = np.asarray(x, dtype=np.float64)
-    relaxed = np.asarray(relaxed, dtype=bool)
+    H, f, C, l, u, lb, ub = qps
+    b, n = x.shape
+    C_full = np.concatenate([C, np.broadcast_to(np.eye(n), (b, n, n))], axis=1)
+    lo = np.concatenate([_fin(l), _fin(lb)], axis=1)
+    hi = np.concatenate([_fin(u), _fin(ub)], axis=1)
+    z0 = active_duals(H, f, C, l, u, lb, ub, x)
 
     def one(i):
-        return check(*(a[i] for a in arrays), x[i], relaxed=bool(relaxed[i]), penalty=penalty, eps=eps)
+        if relaxed[i]:  # the exact-penalty problem with explicit slacks (rare)
+            x_ref, status, iters = reference(H[i], f[i], C[i], l[i], u[i], lb[i], ub[i], penalty, x[i], eps)
+        else:
+            x_ref, status, iters = _solve(H[i], f[i], C_full[i], lo[i], hi[i], x[i], eps, 1000, z0=z0[i], scale=False)
+        if status != "PROXQP_SOLVED":
+            # ProxSuite 0.8 sometimes reports PRIMAL_INFEASIBLE from a warm start of a feasible
+            # QP; a cold, scaled solve settles it.
+            pen = penalty if relaxed[i] else np.inf
+            x_ref, status, it2 = reference(H[i], f[i], C[i], l[i], u[i], lb[i], ub[i], pen, None, eps)
+            iters += it2
+        return x_ref, status, iters
 
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        out = list(pool.map(one, range(x.shape[0])))
+    if threads > 1 and b > 1:
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            out = list(pool.map(one, range(b)))
+    else:
+        out = [one(i) for i in range(b)]
+    x_ref = np.stack([o[0] for o in out])
+    pen = np.where(relaxed, penalty, np.inf)
     return {
-        "err_inf": np.array([o.err_inf for o in out]),
-        "obj_gap": np.array([o.obj_gap for o in out]),
-        "max_violation": np.array([o.max_violation for o in out]),
-        "ref_status": [o.ref_status for o in out],
+        "err_inf": np.max(np.abs(x - x_ref), axis=1),
+        "obj_gap": objectives(H, f, C, l, u, x, pen) - objectives(H, f, C, l, u, x_ref, pen),
+        "max_violation": violations(C, l, u, lb, ub, x),
+        "ref_status": [o[1] for o in out],
+        "ref_iters": np.array([o[2] for o in out]),
+        "x_ref": x_ref,
     }

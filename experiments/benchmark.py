@@ -15,7 +15,7 @@ dynamic plant. In one run, side by side:
   (``check.check_many`` on ``closedloop.qp_data_from_states``) over every QP of the first --check-seeds
   seeds of the configuration. The plant is nominal (a zero error on X_vx, see ``run_config``).
 - proxsuite_check: the ProxSuite check of every QP of one batch of --check-batch seeds on its own (the
-  QPs rebuilt in JAX as arrays, then ``check.check_many`` in a 2-thread pool warm-started at the JAX
+  QPs rebuilt in JAX as arrays, then ``check.check_many`` (one thread, see its docstring) warm-started at the JAX
   solution); QPs/s in the table and benchmark.json.
 - main_check_all / main_check_none: ``experiments/monte_carlo.py --check all`` and ``--check none``, end
   to end in subprocesses at --main-seeds seeds (its defaults otherwise); the overhead ratio all / none.

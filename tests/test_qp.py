@@ -53,7 +53,8 @@ def test_random_qps_match_proxsuite(batch):
         x_cold, status, _ = check.reference(*d)  # no warm start: ProxSuite on its own
         assert status == "PROXQP_SOLVED" and np.max(np.abs(x_cold - c.x_ref)) <= TOL64, i
         assert c.max_violation <= 1e-9
-        assert abs(c.obj_gap) <= 1e-8 * (1 + abs(check.objective(*d[:5], c.x_ref)))
+        obj_ref = check.objectives(*(np.asarray(a)[None] for a in (*d[:5], c.x_ref)), np.inf)[0]
+        assert abs(c.obj_gap) <= 1e-8 * (1 + abs(obj_ref))
         n_active_box += int(np.sum(np.isclose(c.x_ref, d[5]) | np.isclose(c.x_ref, d[6])))
         Cx = d[2] @ c.x_ref
         n_active_rows += int(np.sum(np.isclose(Cx, d[3]) | np.isclose(Cx, d[4])))
