@@ -138,29 +138,27 @@ def _solve(H, f, C, lo, hi, x0, eps, max_iter, z0=None, scale=True):
 def check(H, f, C, l, u, lb, ub, x_jax, relaxed=False, penalty=np.inf, eps=1e-12) -> CheckResult:
     """Compare one JAX solution with ProxSuite's solution of exactly the same QP."""
     qp = [np.asarray(a, dtype=np.float64)[None] for a in (H, f, C, l, u, lb, ub)]
-    r = _check_batch(qp, np.asarray(x_jax, dtype=np.float64)[None], np.array([bool(relaxed)]), penalty, eps, 1)
+    r = _check_batch(qp, np.asarray(x_jax, dtype=np.float64)[None], np.array([bool(relaxed)]), penalty, eps)
     return CheckResult(float(r["err_inf"][0]), float(r["obj_gap"][0]), float(r["max_violation"][0]),
                        r["ref_status"][0], int(r["ref_iters"][0]), r["x_ref"][0])
 
 
-def check_many(qps, x, relaxed, penalty=np.inf, eps=1e-12, threads: int = 1) -> dict:
+def check_many(qps, x, relaxed, penalty=np.inf, eps=1e-12) -> dict:
     """Check a batch of QPs (arrays with a leading axis, as exported from a JAX run).
 
     The NumPy work (the rows [C; I], the warm-start multipliers, errors, objectives and
-    violations) is done once for the batch, then one ProxSuite solve per QP. ProxSuite 0.8's
-    Python binding holds the GIL while it solves: on 440 QPs of a raster seed a second thread
-    gave 4,476 solves/s against 4,729 in one thread, and ``threads`` > 1 (a thread pool) is slower
-    end to end (2,900 QPs/s against 3,000-3,300). Returns arrays ``err_inf``, ``obj_gap``,
-    ``max_violation``, ``ref_iters``, ``x_ref`` and the list ``ref_status``.
+    violations) is done once for the batch, then one ProxSuite solve per QP, in this thread.
+    Measured on 1,760 QPs of raster seeds (2026-12-14, quiet machine): 3,800-3,940 QPs/s.
+    ProxSuite 0.8's Python binding holds the GIL while it solves (two threads: 4,476 solves/s
+    against 4,729 in one), and a pool of two worker processes was slower (2,300 QPs/s: the QPs,
+    80 kB each, go through a pipe). Returns arrays ``err_inf``, ``obj_gap``, ``max_violation``,
+    ``ref_iters``, ``x_ref`` and the list ``ref_status``.
     """
     arrays = [np.asarray(a, dtype=np.float64) for a in qps]
-    return _check_batch(arrays, np.asarray(x, dtype=np.float64), np.asarray(relaxed, dtype=bool), penalty, eps,
-                        threads)
+    return _check_batch(arrays, np.asarray(x, dtype=np.float64), np.asarray(relaxed, dtype=bool), penalty, eps)
 
 
-def _check_batch(qps, x, relaxed, penalty, eps, threads) -> dict:
-    from concurrent.futures import ThreadPoolExecutor
-
+def _check_batch(qps, x, relaxed, penalty, eps) -> dict:
     H, f, C, l, u, lb, ub = qps
     b, n = x.shape
     C_full = np.concatenate([C, np.broadcast_to(np.eye(n), (b, n, n))], axis=1)
@@ -181,11 +179,7 @@ def _check_batch(qps, x, relaxed, penalty, eps, threads) -> dict:
             iters += it2
         return x_ref, status, iters
 
-    if threads > 1 and b > 1:
-        with ThreadPoolExecutor(max_workers=threads) as pool:
-            out = list(pool.map(one, range(b)))
-    else:
-        out = [one(i) for i in range(b)]
+    out = [one(i) for i in range(b)]
     x_ref = np.stack([o[0] for o in out])
     pen = np.where(relaxed, penalty, np.inf)
     return {
