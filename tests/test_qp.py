@@ -63,6 +63,34 @@ def test_random_qps_match_proxsuite(batch):
     assert bool(jnp.all(res.converged)) and bool(jnp.all(res.status == qp.SOLVED))
 
 
+def test_active_duals_equal_least_squares_over_every_active_row(batch):
+    """``check.active_duals`` uses the box's structure (the box multipliers take up what the rest
+    leaves on the bound components). At the fixture's optima, whose active rows are linearly
+    independent, it must equal plain least squares over every active row of [C; I]
+    (np.linalg.lstsq) and zero the stationarity residual; ``check_many`` must give ``check``'s
+    answers QP by QP. 1e-8: the solutions are exact to about 1e-12, the rows well conditioned."""
+    qps, res = batch
+    arrays = [np.stack(a) for a in zip(*qps)]
+    x = np.asarray(res.x)
+    z = check.active_duals(*arrays, x)
+    many = check.check_many(arrays, x, np.zeros(N_QP, bool))
+    n_general = 0
+    for i, (H, f, C, l, u, lb, ub) in enumerate(qps):
+        Cf, r = np.vstack([C, np.eye(N_VAR)]), np.concatenate([C @ x[i], x[i]])
+        act = np.zeros(r.size, bool)
+        for b in (np.concatenate([l, lb]), np.concatenate([u, ub])):
+            act |= np.isfinite(b) & (np.abs(r - b) <= 1e-9 * np.maximum(1, np.abs(b)))
+        g = H @ x[i] + f
+        z_ls = np.zeros(Cf.shape[0])
+        z_ls[act] = np.linalg.lstsq(Cf[act].T, -g, rcond=None)[0]
+        np.testing.assert_allclose(z[i], z_ls, atol=1e-8, err_msg=str(i))
+        assert np.max(np.abs(g + Cf.T @ z[i])) <= 1e-8
+        n_general += int(act[:N_ROW].sum())
+        one = check.check(H, f, C, l, u, lb, ub, x[i])
+        assert many["err_inf"][i] == one.err_inf and many["ref_status"][i] == one.ref_status
+    assert n_general > N_QP  # the general rows' least squares is exercised, not only the box
+
+
 def test_kkt_residuals_small(batch):
     _, res = batch
     assert float(jnp.max(res.prim_res)) <= 1e-9
