@@ -77,15 +77,6 @@ def _ints(option, text, lo, hi):
     return vals
 
 
-def _names(option, text, allowed):
-    vals = [x.strip() for x in text.split(",") if x.strip()]
-    if not vals:
-        raise cli.UsageError(f"{option} must list at least one of {', '.join(allowed)}, got {text!r}")
-    for v in vals:
-        cli.choice(option, v, allowed)
-    return vals
-
-
 def build_parser():
     f = argparse.ArgumentDefaultsHelpFormatter
     p = cli.ArgumentParser(prog="benchmark.py", description=__doc__.split("\n\n")[0],
@@ -128,9 +119,9 @@ def validate(a):
             setattr(a, k, QUICK[k] if a.quick and k in QUICK else v)
     if a.quick:
         a.in_process = True
-    a.plant_list = _names("--plants", a.plants, cli.PLANTS)
-    a.dtype_list = _names("--dtypes", a.dtypes, cli.DTYPES)
-    a.part_list = _names("--parts", a.parts, PARTS)
+    a.plant_list = cli.name_list("--plants", a.plants, cli.PLANTS)
+    a.dtype_list = cli.name_list("--dtypes", a.dtypes, cli.DTYPES)
+    a.part_list = cli.name_list("--parts", a.parts, PARTS)
     a.seeds_vals = _ints("--seeds-list", a.seeds_list, 1, 1_000_000)
     a.batch_vals = _ints("--batch-sizes", a.batch_sizes, 1, cli.MAX_BATCH)
     cli.int_range("--batch-size", a.batch_size, 1, cli.MAX_BATCH)
