@@ -43,7 +43,7 @@ class SimConfig:
     QPs. The loss and its time are those of the full run, and a run that keeps the path is bit
     for bit the full run (tests/test_sensitivity.py); the other statistics of a lost run are not
     the full run's. For designs that count a lost run as the threshold (``sensitivity``): a lost
-    run of the paper controller costs about 10x a tracked one to the end. Under ``vmap`` the
+    run of the paper controller costs about 20x a tracked one to the end (README). Under ``vmap`` the
     loop runs until every lane is lost.
     """
 
