@@ -10,7 +10,7 @@ the hard QP (and an ADMM infeasibility certificate instead of relaxation).
 
 Method: OSQP-style ADMM (Stellato et al. 2020) on the Jacobi-scaled problem, a fixed
 number of iterations (static), then one active-set "polish": the equality-constrained
-QP on the guessed active set is solved exactly (a dense (n + k) LU, k = the number of
+QP on the guessed active set is solved exactly (a dense (n + k) LDL', k = the number of
 general rows it may keep) and accepted only if it is primal and dual feasible; otherwise
 the ADMM iterate is returned. No Python control flow on traced values: it jits, vmaps
 and differentiates (through the unrolled iterations), in float64 and float32.
@@ -111,6 +111,30 @@ def _row_violation(Cx, l, u):
     return jnp.maximum(jnp.maximum(l - Cx, Cx - u), 0.0)
 
 
+def _ldl(A):
+    """A = L diag(d) L' (L unit lower), no pivoting: A symmetric positive definite or
+    quasi-definite ([PD C'; C -PD], the polish's KKT matrix), which every ordering factors.
+    Column-by-column in a ``fori_loop`` rather than LAPACK: vmap batches ``cho_factor`` and
+    ``lu_factor`` into one LAPACK call that splits its batch over XLA's CPU thread pool from a
+    pool thread, which deadlocks when several host devices run at once (NOTES.md)."""
+    k = A.shape[-1]
+    i = jnp.arange(k)
+
+    def column(j, c):
+        L, d = c
+        v = A[:, j] - L @ (d * L[j])  # column j of A - L D L' (columns >= j of L are still zero)
+        return L.at[:, j].set(jnp.where(i > j, v / v[j], (i == j).astype(A.dtype))), d.at[j].set(v[j])
+
+    return jax.lax.fori_loop(0, k, column, (jnp.zeros_like(A), jnp.zeros(k, A.dtype)))
+
+
+def _ldl_solve(f, b):
+    """Solve A x = b from ``_ldl(A)``; b (k,) or (k, r)."""
+    L, d = f
+    y = jsl.solve_triangular(L, b, lower=True, unit_diagonal=True)
+    return jsl.solve_triangular(L.T, y / (d if b.ndim == 1 else d[:, None]), lower=False, unit_diagonal=True)
+
+
 def dense_operators(qp: QP, settings: Settings = Settings()) -> Operators:
     """Jacobi scaling (diag(Hs) = 1, unit row norms) and a dense Cholesky of K, for any QP."""
     H, f, C = qp.H, qp.f, qp.C
@@ -124,7 +148,7 @@ def dense_operators(qp: QP, settings: Settings = Settings()) -> Operators:
     e = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)
     Cs = e[:, None] * Cd
     K = Hs + (sigma + rho) * jnp.eye(n, dtype=dtype) + rho * Cs.T @ Cs
-    Kinv = jsl.cho_solve(jsl.cho_factor(K), jnp.eye(n, dtype=dtype))
+    Kinv = _ldl_solve(_ldl(K), jnp.eye(n, dtype=dtype))
     return Operators(d=d, e=e, kinv=lambda r: Kinv @ r, cs=lambda x: Cs @ x, cst=lambda y: Cs.T @ y)
 
 
@@ -351,7 +375,7 @@ def _polish_range(qp, hinv, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu,
     rhs = -jnp.concatenate([bB + eB * Hf[iB], bR + CR @ Hf])
     delta = 1e-12 if dtype == jnp.float64 else 1e-6  # dependent active rows (a velocity row = a box row)
     k = kb + kr
-    cf = jsl.cho_factor(S + delta * jnp.trace(S) / k * jnp.eye(k, dtype=dtype))
+    cf = _ldl(S + delta * jnp.trace(S) / k * jnp.eye(k, dtype=dtype))
 
     def apply_At(lam):  # A' lam, (n,)
         return jnp.zeros(n, dtype).at[iB].add(lam[:kb] * eB) + CR.T @ lam[kb:]
@@ -359,13 +383,13 @@ def _polish_range(qp, hinv, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu,
     def apply_A(x):
         return jnp.concatenate([eB * x[iB], CR @ x])
 
-    lam = jsl.cho_solve(cf, rhs)
+    lam = _ldl_solve(cf, rhs)
     x_p = -(Hf + hinv @ apply_At(lam))
     b = jnp.concatenate([bB, bR])
     for _ in range(2):  # iterative refinement on the KKT system [H A'; A 0] (f32: H^-1 and S are inexact)
         r1 = -(H @ x_p + f_p + apply_At(lam))
         Hr = hinv @ r1
-        dlam = jsl.cho_solve(cf, apply_A(Hr) - (b - apply_A(x_p)))
+        dlam = _ldl_solve(cf, apply_A(Hr) - (b - apply_A(x_p)))
         lam = lam + dlam
         x_p = x_p + Hr - hinv @ apply_At(dlam)
     lB, lR = lam[:kb] * eB, lam[kb:] * eR
@@ -406,10 +430,10 @@ def _polish(qp, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol, sca
     else:
         K_exact = K_reg = Ht
         rhs = rx
-    lu = jsl.lu_factor(K_reg)
-    sol = jsl.lu_solve(lu, rhs)
+    fac = _ldl(K_reg)  # quasi-definite: Ht PD, -(1 - e_k) - delta e_k < 0
+    sol = _ldl_solve(fac, rhs)
     for _ in range(3):  # iterative refinement against the unregularised system
-        sol = sol + jsl.lu_solve(lu, rhs - K_exact @ sol)
+        sol = sol + _ldl_solve(fac, rhs - K_exact @ sol)
     x_p = sol[:n]
     y_c = sat_sign * mu
     if k > 0:

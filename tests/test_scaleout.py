@@ -71,3 +71,33 @@ def test_two_processes_write_what_one_process_writes(tmp_path):
         with open(os.path.join(one, name), "rb") as f1, open(os.path.join(two, name), "rb") as f2:
             assert f1.read() == f2.read(), name
     assert not os.path.exists(os.path.join(two, "batches"))  # process 0 finished the run
+
+
+WIDE = r"""
+import jax, numpy as np, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+from auvjax import qp
+assert len(jax.local_devices()) == 2
+rng = np.random.default_rng(0)
+n, m, S = 20, 15, 64
+A = rng.normal(size=(S, n, n))
+q = qp.QP(jnp.asarray(A @ A.transpose(0, 2, 1) + 0.1 * np.eye(n)), jnp.asarray(5 * rng.normal(size=(S, n))),
+          jnp.asarray(rng.normal(size=(S, m, n))), jnp.full((S, m), -0.5), jnp.full((S, m), 0.5),
+          jnp.full((S, n), -0.5), jnp.full((S, n), 0.5))
+mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()), ("s",))
+spec = jax.sharding.PartitionSpec("s")
+solve = jax.vmap(lambda p: qp.solve(p).x)
+x2 = jax.jit(jax.shard_map(solve, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))(q)
+assert np.allclose(np.asarray(jax.jit(solve)(q)), np.asarray(x2), rtol=0, atol=1e-12)
+print("ok")
+"""
+
+
+def test_wide_vmap_on_two_host_devices_does_not_deadlock():
+    """32 QPs vmapped on each of 2 host devices. With LAPACK's batched factorisations (lu_factor,
+    cho_factor) this hung for ever: the batched call splits over XLA's CPU pool from a pool thread
+    while the other device holds the other thread. It takes about 13 s here; the timeout turns a
+    hang into a failure."""
+    r = subprocess.run([sys.executable, "-c", WIDE], capture_output=True, text=True, timeout=300,
+                       env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
