@@ -7,6 +7,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from auvjax import disturbances, inversion, metrics, mpc, plants, qp, structure
 from auvjax.disturbances import DisturbanceParams
@@ -279,5 +280,14 @@ def qp_data(cfg: SimConfig, trace: Trace) -> qp.QP:
 
 
 def qp_data_from_states(cfg: SimConfig, s, v_prev) -> qp.QP:
-    """``qp_data`` from the recorded (steps, 6) poses and MPC states v(k-1) (``Trace.v_prev``) of one run."""
-    return _qp_data_jit(cfg, jnp.asarray(s), jnp.asarray(v_prev), jnp.arange(s.shape[0]))
+    """``qp_data`` from the recorded (steps, 6) poses and MPC states v(k-1) (``Trace.v_prev``) of one
+    run, or (runs, steps, 6) of several: their QPs in one call, run-major (leading axis runs x steps).
+    The run count is padded to a power of two, so a few compiled shapes serve any number."""
+    s, v_prev = np.asarray(s), np.asarray(v_prev)
+    steps = s.shape[-2]
+    s, v_prev = s.reshape(-1, steps, 6), v_prev.reshape(-1, steps, 6)
+    runs = s.shape[0]
+    pad = np.resize(np.arange(runs), 1 << (runs - 1).bit_length())  # repeats of real runs, sliced off
+    k = np.tile(np.arange(steps), pad.size)
+    q = _qp_data_jit(cfg, jnp.asarray(s[pad].reshape(-1, 6)), jnp.asarray(v_prev[pad].reshape(-1, 6)), jnp.asarray(k))
+    return qp.QP(*(a[:runs * steps] for a in q))

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import closedloop, metrics
+from auvjax import check, closedloop, metrics
 from auvjax.disturbances import DisturbanceParams
 
 # the --param-error groups and spec parser live in params (no JAX import); re-exported here
@@ -218,6 +218,18 @@ _traces_jit = jax.jit(lambda cfg, dist, key, seeds: jax.vmap(lambda i: _trace_se
 def traces(cfg: MCConfig, dist, base_key, seeds) -> closedloop.Trace:
     """Full time series of the given seeds (same draws as ``run_seed``), for figures and --save-traces."""
     return _traces_jit(cfg, dist, base_key, jnp.asarray(seeds))
+
+
+def check_runs(sim: closedloop.SimConfig, s, v, qp_x, qp_relaxed) -> np.ndarray:
+    """Every QP of some runs against ProxSuite: the QPs rebuilt from the recorded (runs, steps, 6)
+    poses and MPC states in one JAX call, then ``check.check_many``. Returns err_inf, (runs, steps)."""
+    qp_x = np.asarray(qp_x)
+    runs, steps = qp_x.shape[:2]
+    if runs == 0:
+        return np.zeros((0, steps))
+    out = check.check_many(closedloop.qp_data_from_states(sim, s, v), qp_x.reshape(runs * steps, -1),
+                           np.asarray(qp_relaxed).reshape(-1), penalty=sim.qp.penalty)
+    return out["err_inf"].reshape(runs, steps)
 
 
 def ci95_mean(x: np.ndarray) -> tuple[float, float]:

@@ -233,11 +233,8 @@ def run_config(spec: dict) -> dict:
     wall = float(np.median(walls))
     extra = {"walls": walls}
     n_check = min(spec["check_seeds"], batches[0][1])
-    errs = []
-    for i in range(n_check):
-        q = closedloop.qp_data_from_states(sim, first.s[i], first.v[i])
-        out = check.check_many(q, first.qp_x[i], first.qp_relaxed[i], penalty=sim.qp.penalty)
-        errs.append(float(np.max(out["err_inf"])))
+    err = montecarlo.check_runs(sim, *(np.asarray(getattr(first, k))[:n_check]
+                                       for k in ("s", "v", "qp_x", "qp_relaxed")))
     extra["qps_checked"] = int(n_check * sim.steps)
     extra["not_converged_steps"] = int(np.sum(np.asarray(first.not_converged_steps)))
     ref = spec.get("loop_cte")
@@ -250,17 +247,20 @@ def run_config(spec: dict) -> dict:
     if spec.get("check_batch"):
         k = min(spec["check_batch"], batches[0][1])
         t0 = time.perf_counter()
-        qs = [closedloop.qp_data_from_states(sim, first.s[i], first.v[i]) for i in range(k)]
-        q = jax.tree.map(lambda *a: np.concatenate([np.asarray(x) for x in a]), *qs)
+        jax.block_until_ready(closedloop.qp_data_from_states(sim, first.s[:k], first.v[:k]))  # compiles its shape
+        build_compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        q = jax.tree.map(np.asarray, closedloop.qp_data_from_states(sim, first.s[:k], first.v[:k]))
         t_build = time.perf_counter() - t0
         out = check.check_many(q, np.asarray(first.qp_x[:k]).reshape(k * sim.steps, -1),
                                np.asarray(first.qp_relaxed[:k]).reshape(-1), penalty=sim.qp.penalty)
         t_all = time.perf_counter() - t0
         extra["check"] = dict(seeds=k, qps=k * sim.steps, wall_s=t_all, build_s=t_build,
-                              qps_per_s=k * sim.steps / t_all, max_err=float(np.max(out["err_inf"])))
+                              build_compile_s=build_compile_s, qps_per_s=k * sim.steps / t_all,
+                              max_err=float(np.max(out["err_inf"])))
     row = dict(method=spec["method"], plant=plant, dtype=dtype, seeds=seeds, batch_size=bs,
                qp_iters=spec["qp_iters"], wall_s=wall, compile_s=compile_s, seeds_per_s=seeds / wall,
-               speedup_vs_loop=float("nan"), qp_max_err=max(errs) if errs else float("nan"),
+               speedup_vs_loop=float("nan"), qp_max_err=float(np.max(err)) if err.size else float("nan"),
                peak_rss_mib=_rss_mib())
     return dict(row=row, extra=extra)
 

@@ -228,7 +228,7 @@ def main(argv=None):
     import proxsuite
     from tqdm import tqdm
 
-    from auvjax import check, closedloop, disturbances, io, montecarlo, qp, runstore, trajectories
+    from auvjax import closedloop, disturbances, io, montecarlo, qp, runstore, trajectories
     from auvjax.params import FALCON
 
     traj, dist = trajectories.get(args.trajectory), disturbances.parse(args.disturbance)
@@ -255,15 +255,12 @@ def main(argv=None):
     pending = []
 
     def check_and_save(lo, b, series, idx):
-        errs = []
-        for i in idx:
-            q = closedloop.qp_data_from_states(sim, series["s"][i], series["v"][i])
-            res = check.check_many(q, series["qp_x"][i], series["qp_relaxed"][i], penalty=sim.qp.penalty)
-            # to 1e-12, the reference's own accuracy (eps_abs): ProxSuite's last bits depend on its
-            # memory layout, which differs between processes; a resumed run must give the same tables
-            errs.append(np.round(res["err_inf"], CHECK_DIGITS))
-        b["check_seed"] = b["seed"][np.asarray(idx, dtype=np.int64)]
-        b["check_err"] = np.stack(errs)
+        idx = np.asarray(idx, dtype=np.int64)
+        err = montecarlo.check_runs(sim, *(series[k][idx] for k in ("s", "v", "qp_x", "qp_relaxed")))
+        b["check_seed"] = b["seed"][idx]
+        # to 1e-12, the reference's own accuracy (eps_abs): ProxSuite's last bits depend on its
+        # memory layout, which differs between processes; a resumed run must give the same tables
+        b["check_err"] = np.round(err, CHECK_DIGITS)
         store.save(lo, b)
 
     # a run smaller than one batch is not padded to a full batch

@@ -260,7 +260,7 @@ def main(argv=None):
     import proxsuite
     from tqdm import tqdm
 
-    from auvjax import check, closedloop, disturbances, io, montecarlo, robustness, runstore
+    from auvjax import disturbances, io, montecarlo, robustness, runstore
 
     dist = disturbances.parse(args.disturbance)
     base_key = jax.random.key(args.base_seed)
@@ -303,9 +303,8 @@ def main(argv=None):
                     b = {k: np.asarray(getattr(res, k))[:n] for k in PER_SEED if k != "seed"}
                     b["seed"] = np.asarray(seeds[:n], dtype=np.int64)
                     todo = [i for i in range(n) if seeds[i] < n_check and not b["lost"][i]]
-                    errs = [check.check_many(closedloop.qp_data_from_states(sim, res.s[i], res.v[i]), res.qp_x[i],
-                                             res.qp_relaxed[i], penalty=sim.qp.penalty)["err_inf"] for i in todo]
-                    b["check_err"] = np.concatenate(errs) if errs else np.zeros(0)
+                    b["check_err"] = montecarlo.check_runs(
+                        sim, *(np.asarray(getattr(res, k))[todo] for k in ("s", "v", "qp_x", "qp_relaxed"))).reshape(-1)
                     store.save(idx, b)
                 parts.append(b)
                 idx += 1
