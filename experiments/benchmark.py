@@ -6,8 +6,9 @@ dynamic plant. In one run, side by side:
 - loop: ``auvjax.baseline`` (NumPy prediction and QP assembly + ProxSuite dense, warm-started from the
   previous step, seed after seed) on --loop-seeds seeds; it doubles as a cross-check: its cross-track
   error series are compared with auvjax's for the same seeds (``loop_vs_auvjax_cte`` in benchmark.json).
-- auvjax (``montecarlo.run_batch``, ``MCConfig(vector_width=batch_size)``: the whole batch is one vmapped
-  program) in float64 and float32, over --seeds-list at --batch-size ("auvjax" rows) and over
+- auvjax (``montecarlo.run_batch``, one compiled call per batch; the batch split over the host devices, each
+  device's share ``lax.map`` over vmaps of --vector-width seeds, ``MCConfig.vector_width``) in float64
+  and float32, over --seeds-list at --batch-size ("auvjax" rows) and over
   --batch-sizes ("auvjax_batch_sweep" rows, seeds = max(batch size, --sweep-seeds)). compile_s is the
   AOT lower + compile of the batch program alone; after one untimed warm-up batch, wall_s is the run of
   all batches with the compiled program (``jax.block_until_ready``), the median of --repeats runs when
@@ -100,6 +101,9 @@ def build_parser():
     p.add_argument("--roofline-width", type=int, default=None, help="S of the (S, 60) x (60, 60) roofline (1024)")
     p.add_argument("--repeats", type=int, default=None, help="timed runs per configuration when one is short (3)")
     p.add_argument("--qp-iters", type=int, default=100, help="ADMM iteration budget per warm-started QP")
+    p.add_argument("--vector-width", type=int, default=8,
+                   help="seeds vmapped together on a device; a batch's share of a device is lax.map over such "
+                        "chunks (the largest width up to this that divides it); 0: the share is one vmap")
     p.add_argument("--parts", default=",".join(PARTS), help=f"what to run, comma-separated from {','.join(PARTS)}")
     cli.add_devices_option(p)
     p.add_argument("--in-process", action="store_true", help="run configurations in this process (no per-config RSS)")
@@ -134,6 +138,7 @@ def validate(a):
     cli.int_range("--roofline-width", a.roofline_width, 1, 1_000_000)
     cli.int_range("--repeats", a.repeats, 1, 100)
     cli.int_range("--qp-iters", a.qp_iters, 1, cli.MAX_QP_ITERS)
+    cli.int_range("--vector-width", a.vector_width, 0, cli.MAX_BATCH)
     if a.steps is not None:
         cli.int_range("--steps", a.steps, 11, cli.MAX_STEPS)
     if a.out is None or not a.out:
@@ -207,10 +212,12 @@ def run_config(spec: dict) -> dict:
     sim = _sim(plant, dtype, spec["steps"], spec["qp_iters"])
     # a zero error on one coefficient: the plant stays nominal (scale exactly 1.0), and the per-seed
     # scales are (1,) not (0,), which lax.map(batch_size > 1) cannot reshape (montecarlo, jax 0.10)
-    # seeds split over the CPU's host devices (cli.use_cpu_devices) when the batch divides; the
-    # share of each device is one vmap (vector_width)
+    # seeds split over the CPU's host devices (cli.use_cpu_devices) when the batch divides; each
+    # device's share runs as lax.map over vmaps of --vector-width seeds (0: the share is one vmap)
     n_dev = montecarlo.devices_for(bs, 1, spec.get("cpu_devices", 1))
-    cfg = montecarlo.MCConfig(sim=sim, vector_width=bs // n_dev, param_error=(("X_vx", 0.0),))
+    share, w = bs // n_dev, spec.get("vector_width", 0) or bs // n_dev
+    w = max(d for d in range(1, min(w, share) + 1) if share % d == 0)  # lax.map over chunks of w seeds
+    cfg = montecarlo.MCConfig(sim=sim, vector_width=w, param_error=(("X_vx", 0.0),))
     dist, key = disturbances.parse("random"), jax.random.key(0)
     batches = list(montecarlo.batches(0, seeds, bs))
     if n_dev > 1:
@@ -231,7 +238,7 @@ def run_config(spec: dict) -> dict:
         if walls[0] >= 5.0:
             break
     wall = float(np.median(walls))
-    extra = {"walls": walls}
+    extra = {"walls": walls, "vector_width": w, "devices": n_dev}
     n_check = min(spec["check_seeds"], batches[0][1])
     err = montecarlo.check_runs(sim, *(np.asarray(getattr(first, k))[:n_check]
                                        for k in ("s", "v", "qp_x", "qp_relaxed")))
@@ -438,7 +445,7 @@ def main(argv=None):
     specs = []
     n_dev = len(jax.local_devices()) if args.device == "cpu" else 1
     base = dict(steps=args.steps, qp_iters=args.qp_iters, repeats=args.repeats, check_seeds=args.check_seeds,
-                cpu_devices=n_dev)
+                cpu_devices=n_dev, vector_width=args.vector_width)
     for plant in args.plant_list:
         for dt in args.dtype_list:
             if "auvjax" in parts:
