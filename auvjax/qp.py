@@ -24,7 +24,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 
 SOLVED, MAX_ITER, RELAXED, INFEASIBLE = 0, 1, 2, 3
 STATUS_NAMES = {SOLVED: "solved", MAX_ITER: "max_iter", RELAXED: "relaxed", INFEASIBLE: "infeasible"}
@@ -129,14 +128,19 @@ def _ldl(A):
 
 
 def _ldl_solve(f, b):
-    """Solve A x = b from ``_ldl(A)``; b (k,) or (k, r)."""
+    """Solve A x = b from ``_ldl(A)``; b (k,) or (k, r). Substitution in ``fori_loop``s: a vmapped
+    ``solve_triangular`` (LAPACK trsm) deadlocks the same way, less often."""
     L, d = f
-    y = jsl.solve_triangular(L, b, lower=True, unit_diagonal=True)
-    return jsl.solve_triangular(L.T, y / (d if b.ndim == 1 else d[:, None]), lower=False, unit_diagonal=True)
+    k = d.shape[0]
+    # L y = b, row by row (entries >= j of y are still zero); then L' x = y / d from the last row
+    y = jax.lax.fori_loop(0, k, lambda j, y: y.at[j].set(b[j] - L[j] @ y), jnp.zeros_like(b))
+    z = y / (d if b.ndim == 1 else d[:, None])
+    return jax.lax.fori_loop(0, k, lambda i, x: x.at[k - 1 - i].set(z[k - 1 - i] - L[:, k - 1 - i] @ x),
+                             jnp.zeros_like(b))
 
 
 def dense_operators(qp: QP, settings: Settings = Settings()) -> Operators:
-    """Jacobi scaling (diag(Hs) = 1, unit row norms) and a dense Cholesky of K, for any QP."""
+    """Jacobi scaling (diag(Hs) = 1, unit row norms) and a dense LDL' of K (``_ldl``), for any QP."""
     H, f, C = qp.H, qp.f, qp.C
     n, dtype = f.shape[0], f.dtype
     rho, sigma = settings.rho, settings.sigma
