@@ -73,9 +73,7 @@ def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_ite
         # the slack problem is badly scaled (penalty 1e5 against H ~ 1): a looser target
         x, status, iters = _solve(Hx, fx, Cx, lo, hi, x_init, max(eps, 1e-9), max_iter)
         return x[:n], status, iters
-    Cfull = np.vstack([C, np.eye(n)])
-    lo = np.concatenate([_fin(l), _fin(lb)])
-    hi = np.concatenate([_fin(u), _fin(ub)])
+    Cfull, lo, hi = (a[0] for a in _with_box(C[None], *(np.asarray(a, dtype=np.float64)[None] for a in (l, u, lb, ub))))
     if x0 is None:
         return _solve(H, f, Cfull, lo, hi, None, eps, max_iter)
     x0 = np.asarray(x0, dtype=np.float64)
@@ -115,6 +113,13 @@ def active_duals(H, f, C, l, u, lb, ub, x, tol=1e-9):
     at_lo, at_hi = np.concatenate([lo_c, lo_b], axis=1), np.concatenate([hi_c, hi_b], axis=1)
     z = np.where(at_hi & ~at_lo, np.maximum(z, 0.0), z)
     return np.where(at_lo & ~at_hi, np.minimum(z, 0.0), z)
+
+
+def _with_box(C, l, u, lb, ub):
+    """ProxSuite's general rows [C; I] and their finite bounds, for a batch (leading axis)."""
+    b, n = lb.shape
+    C_full = np.concatenate([C, np.broadcast_to(np.eye(n), (b, n, n))], axis=1)
+    return C_full, np.concatenate([_fin(l), _fin(lb)], axis=1), np.concatenate([_fin(u), _fin(ub)], axis=1)
 
 
 def _solve(H, f, C, lo, hi, x0, eps, max_iter, z0=None, scale=True):
@@ -161,9 +166,7 @@ def check_many(qps, x, relaxed, penalty=np.inf, eps=1e-12) -> dict:
 def _check_batch(qps, x, relaxed, penalty, eps) -> dict:
     H, f, C, l, u, lb, ub = qps
     b, n = x.shape
-    C_full = np.concatenate([C, np.broadcast_to(np.eye(n), (b, n, n))], axis=1)
-    lo = np.concatenate([_fin(l), _fin(lb)], axis=1)
-    hi = np.concatenate([_fin(u), _fin(ub)], axis=1)
+    C_full, lo, hi = _with_box(C, l, u, lb, ub)
     z0 = active_duals(H, f, C, l, u, lb, ub, x)
 
     def one(i):

@@ -27,8 +27,6 @@ from auvjax.params import FALCON, GROUPS, PERTURBABLE, VehicleParams, parse_para
 
 # Per-step histogram of the cross-track error: log-spaced bin edges (m).
 HIST_EDGES = np.concatenate([[0.0], np.logspace(-6, 3, 181)])
-# A seed "diverged" when its state is non-finite or leaves this envelope.
-ENVELOPE_CTE_M, ENVELOPE_PITCH = metrics.ENVELOPE_CTE_M, metrics.ENVELOPE_PITCH
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,18 +120,17 @@ def run_seed(cfg: MCConfig, dist: DisturbanceParams, base_key, seed, fractions=N
 def reduce_trace(cfg: MCConfig, scales, tr: closedloop.Trace) -> SeedResult:
     """A run's series -> per-seed statistics (shared by ``run_seed`` and ``run_seed_scaled``)."""
     st = metrics.stats(tr.cte, tr.t)
-    # non-finite anywhere in what the run returns (not only the state) marks it diverged
+    # diverged: non-finite anywhere in what the run returns, or a step outside metrics' sane envelope
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in (tr.s, tr.v, tr.cte, tr.u, tr.tau, tr.qp_x)]))
-    inside = (jnp.max(jnp.where(jnp.isfinite(tr.cte), tr.cte, 0.0)) < ENVELOPE_CTE_M) & (
-        jnp.max(jnp.abs(jnp.where(jnp.isfinite(tr.s[:, 4]), tr.s[:, 4], 0.0))) < ENVELOPE_PITCH)
+    diverged = ~finite | jnp.any(metrics.outside_envelope(tr.s, tr.cte))
     bins = jnp.searchsorted(jnp.asarray(HIST_EDGES[1:-1], tr.cte.dtype), tr.cte)
     lost, time_to_loss = loss(tr, cfg.loss_threshold_m)
     return SeedResult(
         scales=scales, cte_mean=st.mean, cte_max=st.max, cte_min=st.min, cte_rms=st.rms,
         cte_final=st.final, qp_residual_max=jnp.max(jnp.maximum(tr.qp_prim_res, tr.qp_dual_res)),
         relaxed_steps=jnp.sum(tr.qp_relaxed), not_converged_steps=jnp.sum(~tr.qp_converged),
-        diverged=~(finite & inside), cte_bins=bins, s=tr.s, v=tr.v_prev, qp_x=tr.qp_x, qp_relaxed=tr.qp_relaxed,
-        lost=lost | ~(finite & inside), time_to_loss=time_to_loss,  # a diverged seed is lost
+        diverged=diverged, cte_bins=bins, s=tr.s, v=tr.v_prev, qp_x=tr.qp_x, qp_relaxed=tr.qp_relaxed,
+        lost=lost | diverged, time_to_loss=time_to_loss,  # a diverged seed is lost
     )
 
 

@@ -298,10 +298,13 @@ def benchmark(df, path: str) -> None:
                        label=f"loop {r['plant']} (NumPy + ProxSuite)")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel("seeds" if x == "seeds" else "batch size (vmapped seeds)")
+        ax.set_xlabel("seeds" if x == "seeds" else "batch size (seeds per compiled call)")
         ax.set_ylabel("seeds / s")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+        else:
+            ax.text(0.5, 0.5, "not run", transform=ax.transAxes, ha="center", va="center", color="0.5")
     axes[0].set_title("throughput against the number of seeds", fontsize=9)
     axes[1].set_title("throughput against the batch size", fontsize=9)
     fig.tight_layout()
