@@ -217,15 +217,18 @@ def traces(cfg: MCConfig, dist, base_key, seeds) -> closedloop.Trace:
     return _traces_jit(cfg, dist, base_key, jnp.asarray(seeds))
 
 
-def check_runs(sim: closedloop.SimConfig, s, v, qp_x, qp_relaxed) -> np.ndarray:
-    """Every QP of some runs against ProxSuite: the QPs rebuilt from the recorded (runs, steps, 6)
-    poses and MPC states in one JAX call, then ``check.check_many``. Returns err_inf, (runs, steps)."""
-    qp_x = np.asarray(qp_x)
+def check_runs(sim: closedloop.SimConfig, res: SeedResult, idx) -> np.ndarray:
+    """Every QP of the runs ``idx`` of a batch's results against ProxSuite: the QPs rebuilt from
+    their recorded poses and MPC states in one JAX call, then ``check.check_many``.
+    Returns err_inf, (len(idx), steps)."""
+    idx = np.asarray(idx, dtype=np.int64)
+    qp_x = np.asarray(res.qp_x)[idx]
     runs, steps = qp_x.shape[:2]
     if runs == 0:
         return np.zeros((0, steps))
-    out = check.check_many(closedloop.qp_data_from_states(sim, s, v), qp_x.reshape(runs * steps, -1),
-                           np.asarray(qp_relaxed).reshape(-1), penalty=sim.qp.penalty)
+    q = closedloop.qp_data_from_states(sim, np.asarray(res.s)[idx], np.asarray(res.v)[idx])
+    out = check.check_many(q, qp_x.reshape(runs * steps, -1), np.asarray(res.qp_relaxed)[idx].reshape(-1),
+                           penalty=sim.qp.penalty)
     return out["err_inf"].reshape(runs, steps)
 
 

@@ -240,8 +240,7 @@ def run_config(spec: dict) -> dict:
     wall = float(np.median(walls))
     extra = {"walls": walls, "vector_width": w, "devices": n_dev}
     n_check = min(spec["check_seeds"], batches[0][1])
-    err = montecarlo.check_runs(sim, *(np.asarray(getattr(first, k))[:n_check]
-                                       for k in ("s", "v", "qp_x", "qp_relaxed")))
+    err = montecarlo.check_runs(sim, first, range(n_check))
     extra["qps_checked"] = int(n_check * sim.steps)
     extra["not_converged_steps"] = int(np.sum(np.asarray(first.not_converged_steps)))
     ref = spec.get("loop_cte")

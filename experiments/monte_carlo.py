@@ -254,10 +254,9 @@ def main(argv=None):
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)  # ProxSuite overlaps the next JAX batch
     pending = []
 
-    def check_and_save(lo, b, series, idx):
-        idx = np.asarray(idx, dtype=np.int64)
-        err = montecarlo.check_runs(sim, *(series[k][idx] for k in ("s", "v", "qp_x", "qp_relaxed")))
-        b["check_seed"] = b["seed"][idx]
+    def check_and_save(lo, b, res, idx):
+        err = montecarlo.check_runs(sim, res, idx)
+        b["check_seed"] = b["seed"][np.asarray(idx, dtype=np.int64)]
         # to 1e-12, the reference's own accuracy (eps_abs): ProxSuite's last bits depend on its
         # memory layout, which differs between processes; a resumed run must give the same tables
         b["check_err"] = np.round(err, CHECK_DIGITS)
@@ -294,8 +293,7 @@ def main(argv=None):
             paths_s = res.s[:k_paths].copy()
         to_check = [i for i in range(n) if seeds[i] - args.seed_start < n_check and not b["diverged"][i]]
         if to_check:
-            series = {k: getattr(res, k) for k in ("s", "v", "qp_x", "qp_relaxed")}
-            pending.append(pool.submit(check_and_save, lo, b, series, to_check))
+            pending.append(pool.submit(check_and_save, lo, b, res, to_check))
         else:
             store.save(lo, b)
         bar.update(n)

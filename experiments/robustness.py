@@ -303,8 +303,7 @@ def main(argv=None):
                     b = {k: np.asarray(getattr(res, k))[:n] for k in PER_SEED if k != "seed"}
                     b["seed"] = np.asarray(seeds[:n], dtype=np.int64)
                     todo = [i for i in range(n) if seeds[i] < n_check and not b["lost"][i]]
-                    b["check_err"] = montecarlo.check_runs(
-                        sim, *(np.asarray(getattr(res, k))[todo] for k in ("s", "v", "qp_x", "qp_relaxed"))).reshape(-1)
+                    b["check_err"] = montecarlo.check_runs(sim, res, todo).reshape(-1)
                     store.save(idx, b)
                 parts.append(b)
                 idx += 1

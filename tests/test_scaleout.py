@@ -94,10 +94,10 @@ print("ok")
 
 
 def test_wide_vmap_on_two_host_devices_does_not_deadlock():
-    """32 QPs vmapped on each of 2 host devices. With LAPACK's batched factorisations (lu_factor,
-    cho_factor) this hung for ever: the batched call splits over XLA's CPU pool from a pool thread
-    while the other device holds the other thread. It takes about 13 s here; the timeout turns a
-    hang into a failure."""
+    """32 QPs vmapped on each of 2 host devices. With LAPACK's batched factorisations and triangular
+    solves (lu_factor, cho_factor, solve_triangular) this hung: the batched call splits over XLA's
+    CPU pool from a pool thread while the other device holds the other thread. It takes about 13 s
+    here; the timeout turns a hang into a failure."""
     r = subprocess.run([sys.executable, "-c", WIDE], capture_output=True, text=True, timeout=300,
                        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
