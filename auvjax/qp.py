@@ -10,7 +10,7 @@ the hard QP (and an ADMM infeasibility certificate instead of relaxation).
 
 Method: OSQP-style ADMM (Stellato et al. 2020) on the Jacobi-scaled problem, a fixed
 number of iterations (static), then one active-set "polish": the equality-constrained
-QP on the guessed active set is solved exactly (a dense (n + k) LDL', k = the number of
+QP on the guessed active set is solved exactly (a dense (n + k) Gauss-Jordan inverse, k = the number of
 general rows it may keep) and accepted only if it is primal and dual feasible; otherwise
 the ADMM iterate is returned. No Python control flow on traced values: it jits, vmaps
 and differentiates (through the unrolled iterations), in float64 and float32.
@@ -54,8 +54,10 @@ class Settings(NamedTuple):
     polish: bool = True
     polish_rows: int = 12  # general rows the dense polish can hold active (k)
     polish_active: int = 32  # box entries the range-space polish (known H^-1) can hold active
+    polish_first: tuple[int, int] | None = (12, 2)  # range-space polish: (box, rows) tried first; the
+    # (polish_active, polish_rows) one runs only where the guessed active set does not fit (None: always)
     polish_rounds: int = 3  # active-set rounds per polish: the ADMM guess, then primal-dual updates
-    polish_every: int = 10  # polish after every this many ADMM iterations (0: once, after all of them)
+    polish_every: int = 25  # polish after every this many ADMM iterations (0: once, after all of them)
     early_exit: bool = True  # stop at the first accepted polish (a while loop: reverse-mode AD needs False)
     tol: float | None = None  # absolute tolerance; None = 1e-8 (float64) / 1e-6 (float32)
 
@@ -110,37 +112,30 @@ def _row_violation(Cx, l, u):
     return jnp.maximum(jnp.maximum(l - Cx, Cx - u), 0.0)
 
 
-def _ldl(A):
-    """A = L diag(d) L' (L unit lower), no pivoting: A symmetric positive definite or
-    quasi-definite ([PD C'; C -PD], the polish's KKT matrix), which every ordering factors.
-    Column-by-column in a ``fori_loop`` rather than LAPACK: vmap batches ``cho_factor`` and
-    ``lu_factor`` into one LAPACK call that splits its batch over XLA's CPU thread pool from a
-    pool thread, which deadlocks when several host devices run at once (NOTES.md)."""
+def _inv(A):
+    """A^-1 by Gauss-Jordan exchange steps on every pivot in order, no pivoting: for A symmetric
+    positive definite or quasi-definite ([PD C'; C -PD], the polish's KKT matrix) every pivot is
+    that of an LDL' and nonzero. k steps of a rank-1 update in one ``fori_loop``: far fewer
+    sequential steps than a factorisation plus substitutions, and no LAPACK, whose vmapped
+    factorisations and triangular solves split their batch over XLA's CPU thread pool from a pool
+    thread and deadlock when several host devices run at once (NOTES.md)."""
     k = A.shape[-1]
     i = jnp.arange(k)
 
-    def column(j, c):
-        L, d = c
-        v = A[:, j] - L @ (d * L[j])  # column j of A - L D L' (columns >= j of L are still zero)
-        return L.at[:, j].set(jnp.where(i > j, v / v[j], (i == j).astype(A.dtype))), d.at[j].set(v[j])
+    def exchange(j, A):
+        p = A[j, j]
+        c = A[:, j] / p
+        r = A[j]
+        B = A - jnp.outer(c, r)  # a_il - a_ij a_jl / p
+        B = jnp.where(i[None, :] == j, c[:, None], B)  # column j: a_ij / p
+        B = jnp.where(i[:, None] == j, -r[None, :] / p, B)  # row j: -a_jl / p
+        return B.at[j, j].set(1.0 / p)
 
-    return jax.lax.fori_loop(0, k, column, (jnp.zeros_like(A), jnp.zeros(k, A.dtype)))
-
-
-def _ldl_solve(f, b):
-    """Solve A x = b from ``_ldl(A)``; b (k,) or (k, r). Substitution in ``fori_loop``s: a vmapped
-    ``solve_triangular`` (LAPACK trsm) deadlocks the same way, less often."""
-    L, d = f
-    k = d.shape[0]
-    # L y = b, row by row (entries >= j of y are still zero); then L' x = y / d from the last row
-    y = jax.lax.fori_loop(0, k, lambda j, y: y.at[j].set(b[j] - L[j] @ y), jnp.zeros_like(b))
-    z = y / (d if b.ndim == 1 else d[:, None])
-    return jax.lax.fori_loop(0, k, lambda i, x: x.at[k - 1 - i].set(z[k - 1 - i] - L[:, k - 1 - i] @ x),
-                             jnp.zeros_like(b))
+    return jax.lax.fori_loop(0, k, exchange, A)
 
 
 def dense_operators(qp: QP, settings: Settings = Settings()) -> Operators:
-    """Jacobi scaling (diag(Hs) = 1, unit row norms) and a dense LDL' of K (``_ldl``), for any QP."""
+    """Jacobi scaling (diag(Hs) = 1, unit row norms) and K^-1 (``_inv``), for any QP."""
     H, f, C = qp.H, qp.f, qp.C
     n, dtype = f.shape[0], f.dtype
     rho, sigma = settings.rho, settings.sigma
@@ -152,7 +147,7 @@ def dense_operators(qp: QP, settings: Settings = Settings()) -> Operators:
     e = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)
     Cs = e[:, None] * Cd
     K = Hs + (sigma + rho) * jnp.eye(n, dtype=dtype) + rho * Cs.T @ Cs
-    Kinv = _ldl_solve(_ldl(K), jnp.eye(n, dtype=dtype))
+    Kinv = _inv(K)
     return Operators(d=d, e=e, kinv=lambda r: Kinv @ r, cs=lambda x: Cs @ x, cst=lambda y: Cs.T @ y)
 
 
@@ -229,25 +224,31 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
 
     def polish(state):
         """Polish rounds: the first guesses the active set from the ADMM iterate, later ones
-        from the previous round (a primal-dual active-set step); keep the first accepted."""
+        from the previous round (a primal-dual active-set step); keep the first accepted.
+        early_exit: a while loop that stops at it (under vmap, once every lane has one)."""
         _, zb, zc, yb, yc, _, _ = state
         x_a, yb_a, yc_a, sat, sat_sign, scale_p = iterate(state)
-        x_p, yb_p, yc_p, ok_p = x_a, yb_a, yc_a, jnp.array(False)
-        guess = (zb, zc, yb, yc)
-        for _ in range(settings.polish_rounds):
+
+        def one_round(c):
+            r, guess, x_p, yb_p, yc_p, ok_p = c
             args = (*guess, lbs, ubs, ls, us, sat, sat_sign, mu if soft else 0.0)
             if ops.hinv is None:
-                x_r, yb_r, yc_r, ok_r = _polish(qp, *args, settings.polish_rows, tol, scale_p, scale_d)
+                x_r, yb_r, yc_r, ok_r, _ = _polish(qp, ops, *args, settings.polish_rows, tol, scale_p, scale_d)
             else:
-                x_r, yb_r, yc_r, ok_r = _polish_range(qp, ops.hinv, *args, settings.polish_active,
-                                                      settings.polish_rows, tol, scale_p, scale_d)
+                x_r, yb_r, yc_r, ok_r = _polish_tiers(qp, ops, args, settings, tol, scale_p, scale_d)
             take = ok_r & ~ok_p
             x_p = jnp.where(take, jnp.clip(x_r, qp.lb, qp.ub), x_p)
             yb_p = jnp.where(take, yb_r, yb_p)
             yc_p = jnp.where(take, yc_r, yc_p)
-            ok_p = ok_p | ok_r
-            guess = (x_r / d, e * (C @ x_r), yb_r * d, yc_r / e)
-        return (x_p, yb_p, yc_p), ok_p
+            return r + 1, (x_r / d, ops.cs(x_r / d), yb_r * d, yc_r / e), x_p, yb_p, yc_p, ok_p | ok_r
+
+        c = (jnp.array(0, jnp.int32), (zb, zc, yb, yc), x_a, yb_a, yc_a, jnp.array(False))
+        if settings.early_exit:
+            c = jax.lax.while_loop(lambda c: ~c[5] & (c[0] < settings.polish_rounds), one_round, c)
+        else:
+            for _ in range(settings.polish_rounds):
+                c = one_round(c)
+        return c[2:5], c[5]
 
     # ADMM in chunks of polish_every iterations with a polish after each; the first accepted
     # polish is kept. early_exit stops there (a while loop: forward-mode differentiable only);
@@ -276,11 +277,11 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
     x_a, yb_a, yc_a, sat, _, scale_p = iterate(state)
 
     def residuals(x, y_b, y_c):
-        Cx = C @ x
+        Cx = _cx(ops, x)
         viol_rows = _row_violation(Cx, l, u)
         box = jnp.max(jnp.maximum(jnp.maximum(lb - x, x - ub), 0.0))
         prim = jnp.maximum(box, jnp.max(jnp.where(sat, 0.0, viol_rows), initial=0.0))
-        dual = jnp.max(jnp.abs(H @ x + f + y_b + C.T @ y_c))
+        dual = jnp.max(jnp.abs(H @ x + f + y_b + _ctx(ops, y_c)))
         return prim, dual, jnp.max(viol_rows, initial=0.0)
 
     prim_a, dual_a, _ = residuals(x_a, yb_a, yc_a)
@@ -317,6 +318,16 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
     )
 
 
+def _cx(ops: Operators, x):
+    """C x from the scaled operators (Cs = E C D): structured when ``ops`` is; no dense C product."""
+    return ops.cs(x / ops.d) / ops.e
+
+
+def _ctx(ops: Operators, y):
+    """C' y from the scaled operators."""
+    return ops.cst(y / ops.e) / ops.d
+
+
 def _guess(zb, zc, yb, yc, lbs, ubs, ls, us, sat):
     """Active set guessed from a (scaled) primal-dual point: OSQP's polish rule."""
     box_lo = zb - lbs < -yb
@@ -335,10 +346,10 @@ def _compact(active, k, dtype):
     return idx, (jnp.arange(k) < jnp.sum(active)).astype(dtype)
 
 
-def _accept(qp, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d):
+def _accept(qp, ops, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d):
     """An active-set solution is the QP's when it is primal and dual feasible."""
     H, f, C, l, u, lb, ub = qp
-    Cx = C @ x_p
+    Cx = _cx(ops, x_p)
     tp, td = tol * scale_p, tol * scale_d
     box_viol = jnp.max(jnp.maximum(jnp.maximum(lb - x_p, x_p - ub), 0.0))
     row_viol = jnp.max(jnp.where(sat, 0.0, _row_violation(Cx, l, u)), initial=0.0)
@@ -350,11 +361,34 @@ def _accept(qp, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu
     return (box_viol <= tp) & (row_viol <= tp) & sat_ok & sign_ok
 
 
-def _polish_range(qp, hinv, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, kb, kr, tol, scale_p, scale_d):
+def _polish_tiers(qp, ops, args, settings: Settings, tol, scale_p, scale_d):
+    """The range-space polish, first with the small (box, rows) capacity ``polish_first``; the
+    full-size one only where the guessed active set did not fit. Its Gauss-Jordan inverse costs
+    about k^2 per step over k steps, and most MPC QPs here have under 8 active entries (README).
+    early_exit: the full-size one is a while loop run at most once (under vmap: once, masked, when
+    any lane needs it); otherwise both run and the full-size result is selected where needed."""
+    def big(args):
+        return _polish_range(qp, ops, *args, settings.polish_active, settings.polish_rows, tol, scale_p, scale_d)[:4]
+
+    if settings.polish_first is None:
+        return big(args)
+    *small, fits = _polish_range(qp, ops, *args, *settings.polish_first, tol, scale_p, scale_d)
+    if settings.early_exit:
+        # the barrier ties the inputs to the carry: XLA would otherwise hoist the loop-invariant
+        # body out of the loop and run it always
+        def body(c):
+            a, _ = jax.lax.optimization_barrier((args[:-1], c))  # args[-1]: mu, static
+            return (*big((*a, args[-1])), jnp.array(True))
+        return jax.lax.while_loop(lambda c: ~c[4], body, (*small, fits))[:4]
+    return jax.tree.map(lambda a, b: jnp.where(fits, a, b), tuple(small), big(args))
+
+
+def _polish_range(qp, ops, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, kb, kr, tol, scale_p, scale_d):
     """Range-space solve on the guessed active set with a known H^-1. Equality rows: the kb most
     likely active box entries and kr general rows; the Schur complement A H^-1 A' is a gather of
     H^-1 for the box part, so its cost is in the (few) general rows."""
     H, f, C, l, u, lb, ub = qp
+    hinv = ops.hinv
     n, m = f.shape[0], C.shape[0]
     dtype = f.dtype
     kb, kr = min(kb, n), min(kr, m)
@@ -363,7 +397,7 @@ def _polish_range(qp, hinv, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu,
 
     iB, eB = _compact(box, kb, dtype)
     iR, eR = _compact(row, kr, dtype)
-    f_p = f + C.T @ (sat_sign * mu)  # saturated rows: the penalty's slope
+    f_p = f + _ctx(ops, sat_sign * mu)  # saturated rows: the penalty's slope
     Hf = hinv @ f_p
     CR = C[iR] * eR[:, None]
     HCt = hinv @ CR.T  # (n, kr)
@@ -379,7 +413,7 @@ def _polish_range(qp, hinv, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu,
     rhs = -jnp.concatenate([bB + eB * Hf[iB], bR + CR @ Hf])
     delta = 1e-12 if dtype == jnp.float64 else 1e-6  # dependent active rows (a velocity row = a box row)
     k = kb + kr
-    cf = _ldl(S + delta * jnp.trace(S) / k * jnp.eye(k, dtype=dtype))
+    Sinv = _inv(S + delta * jnp.trace(S) / k * jnp.eye(k, dtype=dtype))
 
     def apply_At(lam):  # A' lam, (n,)
         return jnp.zeros(n, dtype).at[iB].add(lam[:kb] * eB) + CR.T @ lam[kb:]
@@ -387,24 +421,25 @@ def _polish_range(qp, hinv, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu,
     def apply_A(x):
         return jnp.concatenate([eB * x[iB], CR @ x])
 
-    lam = _ldl_solve(cf, rhs)
+    lam = Sinv @ rhs
     x_p = -(Hf + hinv @ apply_At(lam))
     b = jnp.concatenate([bB, bR])
     for _ in range(2):  # iterative refinement on the KKT system [H A'; A 0] (f32: H^-1 and S are inexact)
         r1 = -(H @ x_p + f_p + apply_At(lam))
         Hr = hinv @ r1
-        dlam = _ldl_solve(cf, apply_A(Hr) - (b - apply_A(x_p)))
+        dlam = Sinv @ (apply_A(Hr) - (b - apply_A(x_p)))
         lam = lam + dlam
         x_p = x_p + Hr - hinv @ apply_At(dlam)
     lB, lR = lam[:kb] * eB, lam[kb:] * eR
     y_b = jnp.zeros(n, dtype).at[iB].add(lB)
     y_c = jnp.zeros(m, dtype).at[iR].add(lR) + sat_sign * mu
-    ok = (_accept(qp, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d)
-          & (jnp.sum(box) <= kb) & (jnp.sum(row) <= kr) & jnp.all(jnp.isfinite(lam)))
-    return x_p, y_b, y_c, ok
+    fits = (jnp.sum(box) <= kb) & (jnp.sum(row) <= kr)
+    ok = (_accept(qp, ops, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d)
+          & fits & jnp.all(jnp.isfinite(lam)))
+    return x_p, y_b, y_c, ok, fits
 
 
-def _polish(qp, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol, scale_p, scale_d):
+def _polish(qp, ops, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol, scale_p, scale_d):
     """Exact solve on the active set guessed from the ADMM iterate (OSQP's rule, scaled)."""
     H, f, C, l, u, lb, ub = qp
     n, m = f.shape[0], C.shape[0]
@@ -416,7 +451,7 @@ def _polish(qp, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol, sca
 
     free = (~(box_lo | box_hi)).astype(dtype)
     xb = jnp.where(box_lo, lb, jnp.where(box_hi, ub, 0.0))
-    f_p = f + C.T @ (sat_sign * mu)  # saturated rows: penalty slope, eq. of the l1 term
+    f_p = f + _ctx(ops, sat_sign * mu)  # saturated rows: penalty slope, eq. of the l1 term
     Ht = free[:, None] * H * free[None, :] + jnp.diag(1.0 - free)
     rx = free * (-f_p - H @ xb) + xb
 
@@ -434,16 +469,16 @@ def _polish(qp, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol, sca
     else:
         K_exact = K_reg = Ht
         rhs = rx
-    fac = _ldl(K_reg)  # quasi-definite: Ht PD, -(1 - e_k) - delta e_k < 0
-    sol = _ldl_solve(fac, rhs)
+    Kinv = _inv(K_reg)  # quasi-definite: Ht PD, -(1 - e_k) - delta e_k < 0
+    sol = Kinv @ rhs
     for _ in range(3):  # iterative refinement against the unregularised system
-        sol = sol + _ldl_solve(fac, rhs - K_exact @ sol)
+        sol = sol + Kinv @ (rhs - K_exact @ sol)
     x_p = sol[:n]
     y_c = sat_sign * mu
     if k > 0:
         y_c = y_c.at[idx].add(sol[n:] * e_k)
-    g = H @ x_p + f + C.T @ y_c
+    g = H @ x_p + f + _ctx(ops, y_c)
     y_b = -g * (1.0 - free)
-    ok = (_accept(qp, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d)
+    ok = (_accept(qp, ops, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d)
           & (n_active <= k) & jnp.all(jnp.isfinite(sol)))
-    return x_p, y_b, y_c, ok  # unclipped: the next round reads its box violations
+    return x_p, y_b, y_c, ok, n_active <= k  # unclipped: the next round reads its box violations
