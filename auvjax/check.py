@@ -122,22 +122,39 @@ def _with_box(C, l, u, lb, ub):
     return C_full, np.concatenate([_fin(l), _fin(lb)], axis=1), np.concatenate([_fin(u), _fin(ub)], axis=1)
 
 
-def _solve(H, f, C, lo, hi, x0, eps, max_iter, z0=None, scale=True):
-    qp = proxsuite.proxqp.dense.QP(H.shape[0], 0, C.shape[0])
+def _new_qp(n, m, eps, max_iter, warm):
+    qp = proxsuite.proxqp.dense.QP(n, 0, m)
     st = qp.settings
     st.eps_abs, st.eps_rel, st.max_iter = eps, 0.0, max_iter
     # The default infeasibility threshold declared feasible MPC QPs with a row 1e-6 from
     # its bound infeasible; a feasible QP must never be reported infeasible here.
     st.eps_primal_inf = st.eps_dual_inf = 1e-20
-    if x0 is not None:
+    if warm:
         st.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
-    qp.init(H, f, None, None, C, lo, hi, compute_preconditioner=scale)
+    return qp
+
+
+def _result(qp):
+    r = qp.results
+    return np.array(r.x), str(r.info.status).split(".")[-1], int(r.info.iter)
+
+
+def _solve(H, f, C, lo, hi, x0, eps, max_iter, z0=None, scale=True, qp=None, fresh=True):
+    """One ProxSuite solve. ``qp``: an object from ``_new_qp`` of the same sizes to reuse (unscaled
+    warm solves): ``fresh`` inits it, otherwise ``update`` replaces all its data. That halves the
+    cost of a certificate against a new object and ``init`` (10,000 against 5,000 QPs/s on 1,760
+    raster QPs, the same solutions)."""
+    if qp is None:
+        qp = _new_qp(H.shape[0], C.shape[0], eps, max_iter, x0 is not None)
+    if fresh:
+        qp.init(H, f, None, None, C, lo, hi, compute_preconditioner=scale)
+    else:
+        qp.update(H=H, g=f, C=C, l=lo, u=hi, update_preconditioner=False)
     if x0 is None:
         qp.solve()
     else:
         qp.solve(np.asarray(x0, dtype=np.float64), None, z0)
-    r = qp.results
-    return np.array(r.x), str(r.info.status).split(".")[-1], int(r.info.iter)
+    return _result(qp)
 
 
 def check(H, f, C, l, u, lb, ub, x_jax, relaxed=False, penalty=np.inf, eps=1e-12) -> CheckResult:
@@ -152,8 +169,8 @@ def check_many(qps, x, relaxed, penalty=np.inf, eps=1e-12) -> dict:
     """Check a batch of QPs (arrays with a leading axis, as exported from a JAX run).
 
     The NumPy work (the rows [C; I], the warm-start multipliers, errors, objectives and
-    violations) is done once for the batch, then one ProxSuite solve per QP, in this thread.
-    Measured on 1,760 QPs of raster seeds (2026-12-14, quiet machine): 3,800-3,940 QPs/s.
+    violations) is done once for the batch, then one ProxSuite solve per QP, in this thread,
+    all but the relaxed ones through one reused ProxSuite object (``_solve``).
     ProxSuite 0.8's Python binding holds the GIL while it solves (two threads: 4,476 solves/s
     against 4,729 in one), and a pool of two worker processes was slower (2,300 QPs/s: the QPs,
     80 kB each, go through a pipe). Returns arrays ``err_inf``, ``obj_gap``, ``max_violation``,
@@ -168,12 +185,17 @@ def _check_batch(qps, x, relaxed, penalty, eps) -> dict:
     b, n = x.shape
     C_full, lo, hi = _with_box(C, l, u, lb, ub)
     z0 = active_duals(H, f, C, l, u, lb, ub, x)
+    shared = []  # one ProxSuite object for the batch's unscaled warm solves, made on first use
 
     def one(i):
         if relaxed[i]:  # the exact-penalty problem with explicit slacks (rare)
             x_ref, status, iters = reference(H[i], f[i], C[i], l[i], u[i], lb[i], ub[i], penalty, x[i], eps)
         else:
-            x_ref, status, iters = _solve(H[i], f[i], C_full[i], lo[i], hi[i], x[i], eps, 1000, z0=z0[i], scale=False)
+            fresh = not shared
+            if fresh:
+                shared.append(_new_qp(n, C_full.shape[1], eps, 1000, True))
+            x_ref, status, iters = _solve(H[i], f[i], C_full[i], lo[i], hi[i], x[i], eps, 1000, z0=z0[i],
+                                          scale=False, qp=shared[0], fresh=fresh)
         if status != "PROXQP_SOLVED":
             # ProxSuite 0.8 sometimes reports PRIMAL_INFEASIBLE from a warm start of a feasible
             # QP; a cold, scaled solve settles it.

@@ -91,6 +91,25 @@ def test_active_duals_equal_least_squares_over_every_active_row(batch):
     assert n_general > N_QP  # the general rows' least squares is exercised, not only the box
 
 
+def test_check_many_reused_proxsuite_object_solves_each_qp(batch):
+    """``check_many`` reuses one ProxSuite object (``update`` with each QP's data). Warm-started
+    off the optimum (every other QP's x moved by 1e-3 inside the box), each reference must still be
+    that QP's own cold ProxSuite solution (1e-6, as above): an object that kept an earlier QP's data
+    would give that QP's optimum, and the moved QPs must report about the move as err_inf."""
+    qps, res = batch
+    arrays = [np.stack(a) for a in zip(*qps)]
+    x = np.asarray(res.x).copy()
+    moved = np.arange(N_QP) % 2 == 1
+    x[moved] = np.clip(x[moved] + 1e-3, arrays[5][moved], arrays[6][moved])
+    many = check.check_many(arrays, x, np.zeros(N_QP, bool))
+    for i, d in enumerate(qps):
+        x_cold, status, _ = check.reference(*d)
+        assert status == "PROXQP_SOLVED" and many["ref_status"][i] == "PROXQP_SOLVED", i
+        assert np.max(np.abs(many["x_ref"][i] - x_cold)) <= TOL64, i
+    assert np.all(many["err_inf"][moved] >= 5e-4) and np.all(many["err_inf"][~moved] <= TOL64)
+    assert np.all(many["ref_iters"][moved] > 0)
+
+
 def test_kkt_residuals_small(batch):
     _, res = batch
     assert float(jnp.max(res.prim_res)) <= 1e-9
