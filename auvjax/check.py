@@ -185,17 +185,16 @@ def _check_batch(qps, x, relaxed, penalty, eps) -> dict:
     b, n = x.shape
     C_full, lo, hi = _with_box(C, l, u, lb, ub)
     z0 = active_duals(H, f, C, l, u, lb, ub, x)
-    shared = []  # one ProxSuite object for the batch's unscaled warm solves, made on first use
+    # one ProxSuite object for the batch's unscaled warm solves: init at the first, update after
+    shared = None if relaxed.all() else _new_qp(n, C_full.shape[1], eps, 1000, True)
+    first = -1 if shared is None else int(np.argmin(relaxed))  # the first QP not relaxed
 
     def one(i):
         if relaxed[i]:  # the exact-penalty problem with explicit slacks (rare)
             x_ref, status, iters = reference(H[i], f[i], C[i], l[i], u[i], lb[i], ub[i], penalty, x[i], eps)
         else:
-            fresh = not shared
-            if fresh:
-                shared.append(_new_qp(n, C_full.shape[1], eps, 1000, True))
             x_ref, status, iters = _solve(H[i], f[i], C_full[i], lo[i], hi[i], x[i], eps, 1000, z0=z0[i],
-                                          scale=False, qp=shared[0], fresh=fresh)
+                                          scale=False, qp=shared, fresh=i == first)
         if status != "PROXQP_SOLVED":
             # ProxSuite 0.8 sometimes reports PRIMAL_INFEASIBLE from a warm start of a feasible
             # QP; a cold, scaled solve settles it.

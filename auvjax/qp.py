@@ -233,14 +233,15 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
             r, guess, x_p, yb_p, yc_p, ok_p = c
             args = (*guess, lbs, ubs, ls, us, sat, sat_sign, mu if soft else 0.0)
             if ops.hinv is None:
-                x_r, yb_r, yc_r, ok_r, _ = _polish(qp, ops, *args, settings.polish_rows, tol, scale_p, scale_d)
+                x_r, yb_r, yc_r, ok_r = _polish(qp, ops, *args, settings.polish_rows, tol, scale_p, scale_d)
             else:
                 x_r, yb_r, yc_r, ok_r = _polish_tiers(qp, ops, args, settings, tol, scale_p, scale_d)
             take = ok_r & ~ok_p
             x_p = jnp.where(take, jnp.clip(x_r, qp.lb, qp.ub), x_p)
             yb_p = jnp.where(take, yb_r, yb_p)
             yc_p = jnp.where(take, yc_r, yc_p)
-            return r + 1, (x_r / d, ops.cs(x_r / d), yb_r * d, yc_r / e), x_p, yb_p, yc_p, ok_p | ok_r
+            xs_r = x_r / d
+            return r + 1, (xs_r, ops.cs(xs_r), yb_r * d, yc_r / e), x_p, yb_p, yc_p, ok_p | ok_r
 
         c = (jnp.array(0, jnp.int32), (zb, zc, yb, yc), x_a, yb_a, yc_a, jnp.array(False))
         if settings.early_exit:
@@ -481,4 +482,4 @@ def _polish(qp, ops, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol
     y_b = -g * (1.0 - free)
     ok = (_accept(qp, ops, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d)
           & (n_active <= k) & jnp.all(jnp.isfinite(sol)))
-    return x_p, y_b, y_c, ok, n_active <= k  # unclipped: the next round reads its box violations
+    return x_p, y_b, y_c, ok  # unclipped: the next round reads its box violations
