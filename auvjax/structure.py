@@ -11,9 +11,12 @@ kron(I3, A) + kron(P, W) with constant N x N blocks A (SPD), W (PSD) and a 3 x 3
 matrix P (g g' for the linear group, G2'G2 for the angular one). With A = L L' and
 L^-1 W L^-T = V diag(mu) V' (computed once, NumPy), M = V' L^-1 gives
     K^-1 = (I3 (x) M') (I3 (x) I + P (x) diag(mu))^-1 (I3 (x) M),
-and the middle factor is N independent 3 x 3 systems I + mu_m P. Every ADMM iteration is
-then four products with shared constant matrices (one GEMM per batch under vmap) and 3 x 3
-algebra per mode: no per-QP factorisation and no per-QP matrix in memory.
+and the middle factor is N independent 3 x 3 systems I + mu_m P. With x as an (N, 6) array
+(stage, channel), every ADMM iteration is then products with small shared constants, the
+(2N, 2N) blockdiag(M_lin, M_ang) and the (2N, N) [T Lw; L1], and 3 x 3 algebra per mode: no
+per-QP factorisation and no per-QP matrix in memory. (The same maps as dense (6N, 6N) and
+(12N, 6N) Kronecker-expanded matrices, one GEMM each under vmap, cost about 1.7x the ADMM time:
+most of their entries are zero; README Performance.)
 
 The scaling is constant (Jacobi on H, the generic solver's row-norm rule applied to each
 row's attitude-free pattern), so it is the same for every step, attitude and seed. The
@@ -65,14 +68,10 @@ def _constants(cfg: MPCConfig, rho: float, sigma: float):
 
     M_l, mu_l = group(blocks[0], d[0], e_v[0], e_z)
     M_a, mu_a = group(blocks[3], d[3], e_v[3], e_a)
-    e = np.concatenate([e_z[None], np.broadcast_to(e_a, (3, N)), e_v]).T.reshape(-1)  # QP row order
-    d_flat = d.T.reshape(-1)  # stage-major
-    # Shared dense maps (stage-major x): Mbig = blockdiag_c(M_group(c)) to (mode, channel) order;
-    # Q D = the Lw- and L1-weighted stage sums of every channel, before the per-QP 3 x 3 factors.
-    I6 = np.eye(6)
-    Mbig = sum(np.kron(M, np.diag(I6[c])) for c, M in enumerate([M_l] * 3 + [M_a] * 3))
-    QD = np.concatenate([T * np.kron(Lw, I6), np.kron(L1, I6)]) * d_flat[None, :]
-    return dict(d=d_flat, e=e, Mbig=Mbig, QD=QD, mu_l=mu_l, mu_a=mu_a, Hinv=np.linalg.inv(H))
+    e = np.concatenate([e_z[None], np.broadcast_to(e_a, (3, N)), e_v]).T  # (N, 10): QP row order
+    Z = np.zeros((N, N))
+    return dict(d=d.T, e=e, M=np.block([[M_l, Z], [Z, M_a]]), P=np.concatenate([T * Lw, L1]),
+                mu_l=mu_l, mu_a=mu_a, Hinv=np.linalg.inv(H))
 
 
 def supported(cfg: MPCConfig) -> bool:
@@ -99,32 +98,33 @@ def operators(cfg: MPCConfig, s, settings: qp.Settings) -> qp.Operators | None:
     dtype = s.dtype
     N = cfg.N
     c = {name: jnp.asarray(v, dtype) for name, v in k.items()}
-    Mbig, QD = c["Mbig"], c["QD"]
+    M, P, d, e = c["M"], c["P"], c["d"], c["e"]  # d (N, 6) and e (N, 10): the scaling as arrays
     g = model.G1(s[3:])[2, :][None, :]  # z row of the rotation (eq. 2), as (1, 3)
     G2 = model.G2(s[3:])  # eq. (3)
     inv_a = _inv3(jnp.eye(3, dtype=dtype)[None] + c["mu_a"][:, None, None] * (G2.T @ G2)[None])  # (N, 3, 3)
     sm_l = c["mu_l"] / (1.0 + c["mu_l"])  # (I + mu g g')^-1 = I - mu/(1 + mu) g g', |g| = 1
-    n = 6 * N
 
-    # Shared matrices carry the flops (one GEMM per batch under vmap); the per-QP 3 x 3 factors
-    # are broadcast sums, which fuse into elementwise loops.
+    def groups(X):  # (N, 6) -> (2N, 3): the linear channels' stages, then the angular ones'
+        return jnp.concatenate([X[:, :3], X[:, 3:]])
+
     def kinv(r):
-        Y = (Mbig @ r).reshape(N, 6)  # (mode, channel)
-        Yl = Y[:, :3] - (sm_l * jnp.sum(Y[:, :3] * g, axis=1))[:, None] * g
-        Ya = jnp.sum(inv_a * Y[:, None, 3:], axis=2)
-        return Mbig.T @ jnp.concatenate([Yl, Ya], axis=1).reshape(-1)
+        Y = M @ groups(r.reshape(N, 6))  # (mode, channel) of each group
+        Yl = Y[:N] - (sm_l * jnp.sum(Y[:N] * g, axis=1))[:, None] * g
+        Ya = jnp.sum(inv_a * Y[N:, None, :], axis=2)
+        X = M.T @ jnp.concatenate([Yl, Ya])
+        return jnp.concatenate([X[:N], X[N:]], axis=1).reshape(-1)
 
     def cs(x):
-        w = QD @ x
-        W, V = w[:n].reshape(N, 6), w[n:].reshape(N, 6)
+        WV = P @ (d * x.reshape(N, 6))  # the Lw- and L1-weighted stage sums of every channel
+        W, V = WV[:N], WV[N:]
         z = jnp.sum(W[:, :3] * g, axis=1, keepdims=True)
         ang = jnp.sum(G2[None] * W[:, None, 3:], axis=2)
-        return c["e"] * jnp.concatenate([z, ang, V], axis=1).reshape(-1)
+        return (e * jnp.concatenate([z, ang, V], axis=1)).reshape(-1)
 
     def cst(y):
-        Y = (c["e"] * y).reshape(N, 10)
+        Y = e * y.reshape(N, 10)
         lin = Y[:, :1] * g
         ang = jnp.sum(G2[None] * Y[:, 1:4, None], axis=1)
-        return QD.T @ jnp.concatenate([jnp.concatenate([lin, ang], axis=1).reshape(-1), Y[:, 4:].reshape(-1)])
+        return (d * (P.T @ jnp.concatenate([jnp.concatenate([lin, ang], axis=1), Y[:, 4:]]))).reshape(-1)
 
-    return qp.Operators(d=c["d"], e=c["e"], kinv=kinv, cs=cs, cst=cst, hinv=c["Hinv"])
+    return qp.Operators(d=d.reshape(-1), e=e.reshape(-1), kinv=kinv, cs=cs, cst=cst, hinv=c["Hinv"])
