@@ -24,10 +24,11 @@ dynamic plant. In one run, side by side:
   S = --roofline-width, measured in this run; and the structured QP path's ADMM iteration on S QPs of
   a recorded run (``structure.operators``, no polish, fixed iterations; the time of 120 minus 20
   iterations). Flops of one ADMM iteration (``qp.solve``'s body with ``structure.operators``): the four
-  shared-matrix products Mbig (60x60), QD (120x60), QD' (60x120), Mbig' (60x60):
-  2 (3600 + 7200 + 7200 + 3600) = 43,200, plus elementwise work counted as 3,600 (about 20 operations
-  per variable and per row, n = 60, m = 100, and the 3x3 per-mode algebra): 46,800 flops per QP and
-  iteration. The achieved rate is reported as a fraction of the measured GEMM rate.
+  products with small shared constants, M (20x20) times (20x3), P = [T Lw; L1] (20x10) times (10x6), P'
+  times (20x6) and M' times (20x3): 2 (1200 + 1200 + 1200 + 1200) = 9,600, plus elementwise work counted
+  as 3,600 (about 20 operations per variable and per row, n = 60, m = 100, and the 3x3 per-mode
+  algebra): 13,200 flops per QP and iteration. The achieved rate is reported as a fraction of the
+  measured GEMM rate (which the small products, far from a GEMM's shape, cannot reach).
 
 Each auvjax configuration runs in its own subprocess (peak RSS per configuration: the process's VmHWM);
 --in-process (implied by --quick) runs them in this process, where peak RSS is the process's high-water
@@ -58,7 +59,7 @@ from auvjax import cli  # noqa: E402  (plain Python: validation runs before JAX 
 COLUMNS = ("method", "plant", "dtype", "seeds", "batch_size", "qp_iters", "wall_s", "compile_s", "seeds_per_s",
            "speedup_vs_loop", "qp_max_err", "peak_rss_mib")
 PARTS = ("loop", "auvjax", "batch", "check", "main", "roofline")
-FLOPS_GEMM = 2 * (3600 + 7200 + 7200 + 3600)  # the four shared-matrix products of one ADMM iteration
+FLOPS_GEMM = 2 * (1200 + 1200 + 1200 + 1200)  # the four shared-matrix products of one ADMM iteration
 FLOPS_ELEMENTWISE = 3600
 FLOPS_ITER = FLOPS_GEMM + FLOPS_ELEMENTWISE
 HERE = os.path.dirname(os.path.abspath(__file__))
