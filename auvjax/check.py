@@ -134,11 +134,6 @@ def _new_qp(n, m, eps, max_iter, warm):
     return qp
 
 
-def _result(qp):
-    r = qp.results
-    return np.array(r.x), str(r.info.status).split(".")[-1], int(r.info.iter)
-
-
 def _solve(H, f, C, lo, hi, x0, eps, max_iter, z0=None, scale=True, qp=None, fresh=True):
     """One ProxSuite solve. ``qp``: an object from ``_new_qp`` of the same sizes to reuse (unscaled
     warm solves): ``fresh`` inits it, otherwise ``update`` replaces all its data. That halves the
@@ -154,7 +149,8 @@ def _solve(H, f, C, lo, hi, x0, eps, max_iter, z0=None, scale=True, qp=None, fre
         qp.solve()
     else:
         qp.solve(np.asarray(x0, dtype=np.float64), None, z0)
-    return _result(qp)
+    r = qp.results
+    return np.array(r.x), str(r.info.status).split(".")[-1], int(r.info.iter)
 
 
 def check(H, f, C, l, u, lb, ub, x_jax, relaxed=False, penalty=np.inf, eps=1e-12) -> CheckResult:

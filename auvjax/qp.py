@@ -8,8 +8,8 @@ so the problem is always feasible and, when the hard QP is feasible and ``penalt
 exceeds its largest multiplier, the solution is the hard QP's. ``penalty = inf`` gives
 the hard QP (and an ADMM infeasibility certificate instead of relaxation).
 
-Method: OSQP-style ADMM (Stellato et al. 2020) on the Jacobi-scaled problem, a fixed
-number of iterations (static), then one active-set "polish": the equality-constrained
+Method: OSQP-style ADMM (Stellato et al. 2020) on the Jacobi-scaled problem, in chunks of
+``polish_every`` iterations (static budget), each followed by an active-set "polish": the equality-constrained
 QP on the guessed active set is solved exactly (a dense (n + k) Gauss-Jordan inverse, k = the number of
 general rows it may keep) and accepted only if it is primal and dual feasible; otherwise
 the ADMM iterate is returned. No Python control flow on traced values: it jits, vmaps
