@@ -33,11 +33,13 @@ HIST_EDGES = np.concatenate([[0.0], np.logspace(-6, 3, 181)])
 class MCConfig:
     """Static Monte Carlo settings.
 
-    vector_width: seeds computed together by ``vmap`` inside a batch. 1 (the default) runs
-    each seed through the same single-seed program, so a seed's results are bit-identical
-    whatever the batch size, chunk or ``seed_start``; on the 2-core CPU it also measured
-    fastest (0.7 s per 440-step seed against 0.9 s at width 64). Wider vectors are for
-    accelerators; their per-seed results then agree to rounding (~1e-12), not bit for bit.
+    vector_width: seeds computed together by ``vmap`` inside a batch (``lax.map`` over the
+    groups). A seed's results are bit-identical whatever the batch size (a multiple of the
+    width), chunk or ``seed_start``: a vmapped while loop freezes finished lanes, so a lane does
+    not depend on its neighbours. Different widths agree to rounding (~1e-12), not bit for bit.
+    1 (the default here) is the single-seed program; ``monte_carlo.py`` uses 8, which ran 1.8x
+    faster on the 2-core CPU (README, Performance). Very wide vmaps waste iterations: the
+    early-exit loops run until every lane has finished.
 
     loss_threshold_m: a seed has *lost* the path at the first step with t >= 5 s (the start-up
     transient of ``metrics.T_SKIP``) whose cross-track error exceeds it, or at the first step

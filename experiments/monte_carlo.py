@@ -66,9 +66,10 @@ def build_parser():
                    help="ProxSuite check: 'all' QPs, K = all QPs of the first K seeds, or 'none' "
                         "(diverged seeds are not checked)")
     p.add_argument("--batch-size", type=int, default=64, help="seeds per compiled vmapped batch")
-    p.add_argument("--vector-width", type=int, default=1,
-                   help="seeds vmapped together inside a batch (must divide --batch-size); 1 keeps every seed "
-                        "bit-identical across batchings and was fastest on the 2-core CPU")
+    p.add_argument("--vector-width", type=int, default=0,
+                   help="seeds vmapped together inside a batch (must divide --batch-size); 0: the largest of 8, 4, "
+                        "2, 1 that divides it (8 was 1.8x faster than 1 on the 2-core CPU). A seed's row is "
+                        "bit-identical in any run of the same width; other widths agree to about 1e-12")
     p.add_argument("--save-traces", type=int, default=0, help="keep full time series of the first K seeds (traces.npz)")
     p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole trajectory)")
     cli.add_devices_option(p)
@@ -93,8 +94,8 @@ def validate(a):
     cli.int_range("--batch-size", a.batch_size, 1, cli.MAX_BATCH)
     cli.int_range("--cpu-devices", a.cpu_devices, 0, 256)
     cli.int_range("--qp-iters", a.qp_iters, 1, cli.MAX_QP_ITERS)
-    if a.vector_width < 1 or a.batch_size % a.vector_width:
-        raise cli.UsageError(f"--vector-width must be a positive divisor of --batch-size ({a.batch_size}), "
+    if a.vector_width < 0 or (a.vector_width and a.batch_size % a.vector_width):
+        raise cli.UsageError(f"--vector-width must be 0 (auto) or a positive divisor of --batch-size ({a.batch_size}), "
                              f"got {a.vector_width}")
     cli.int_range("--save-traces", a.save_traces, 0, cli.MAX_BATCH)
     if a.steps is not None and not 11 <= a.steps <= cli.MAX_STEPS:
@@ -234,7 +235,8 @@ def main(argv=None):
     traj, dist = trajectories.get(args.trajectory), disturbances.parse(args.disturbance)
     sim = closedloop.SimConfig(trajectory=traj, plant=args.plant, dtype=args.dtype, n_steps=args.steps,
                                qp=qp.Settings(iters=args.qp_iters), controller=args.controller)
-    cfg = montecarlo.MCConfig(sim=sim, param_error=perr, vector_width=args.vector_width,
+    width = cli.vector_width(args.vector_width, args.batch_size)
+    cfg = montecarlo.MCConfig(sim=sim, param_error=perr, vector_width=width,
                               loss_threshold_m=args.loss_threshold)
     base_key = jax.random.key(args.base_seed)
     n_check = args.seeds if args.check == "all" else 0 if args.check == "none" else min(int(args.check), args.seeds)
@@ -263,8 +265,8 @@ def main(argv=None):
         store.save(lo, b)
 
     # a run smaller than one batch is not padded to a full batch
-    batch_size = min(args.batch_size, -(-args.seeds // args.vector_width) * args.vector_width)
-    unit = len(jax.local_devices()) * args.vector_width  # seeds are split over this process's devices
+    batch_size = min(args.batch_size, -(-args.seeds // width) * width)
+    unit = len(jax.local_devices()) * width  # seeds are split over this process's devices
     batch_size = -(-batch_size // unit) * unit
     compile_s, n_loaded = None, 0
     k_paths = min(3, args.seeds)
@@ -321,8 +323,8 @@ def main(argv=None):
     config = dict(options=vars(args), param_error=dict(perr), git_commit=commit,
                   versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
                                 proxsuite=getattr(proxsuite, "__version__", "unknown"), pandas=pd.__version__),
-                  device=str(jax.devices()[0]), n_local_devices=len(jax.local_devices()), wall_s=wall,
-                  first_batch_s_incl_compile=compile_s,
+                  device=str(jax.devices()[0]), n_local_devices=len(jax.local_devices()), vector_width=width,
+                  wall_s=wall, first_batch_s_incl_compile=compile_s,
                   seeds_per_s=args.seeds / wall, batches_resumed=n_loaded, n_diverged=n_div, n_lost=n_lost,
                   qp_check=qp_check,
                   ci_method="normal approximation: mean +- 1.959964 std / sqrt(n), lost seeds excluded")

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from auvjax import check, closedloop, disturbances, montecarlo
+from auvjax import check, cli, closedloop, disturbances, montecarlo
 from auvjax.params import FALCON
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -41,6 +41,27 @@ def test_per_seed_results_do_not_depend_on_batch_size(ref8, batch_size):
     got = run(0, 8, batch_size)
     for f in FIELDS:
         np.testing.assert_array_equal(got[f], ref8[f], err_msg=f)
+
+
+def test_vmapped_seeds_do_not_depend_on_their_neighbours(ref8):
+    # monte_carlo.py's default width: a seed's lane sees other seeds and another position in each
+    # batching, yet its row is bit-identical (vmapped while loops freeze finished lanes); against
+    # the one-seed program it differs only by rounding (measured <= 3e-12 on a full raster run);
+    # this CFG's diverging seed (states to 1e27, QPs of garbage) is left out of that comparison
+    wide = dataclasses.replace(CFG, vector_width=8)
+    a = montecarlo.run_batch(wide, DIST, KEY, jnp.arange(0, 16))
+    b = montecarlo.run_batch(wide, DIST, KEY, jnp.arange(4, 20))
+    healthy = ~np.asarray(a.diverged)[:8]
+    assert healthy.sum() >= 6
+    for f in FIELDS:
+        x, y = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
+        np.testing.assert_array_equal(x[4:16], y[:12], err_msg=f)
+        np.testing.assert_allclose(x[:8][healthy], ref8[f][healthy], rtol=0, atol=1e-9, err_msg=f)
+
+
+def test_auto_vector_width_is_the_largest_of_8_4_2_1_dividing_the_batch():
+    assert [cli.vector_width(0, b) for b in (64, 12, 6, 3, 1)] == [8, 4, 2, 1, 1]
+    assert cli.vector_width(5, 10) == 5  # an explicit width is kept
 
 
 def test_seed_start_chunks_give_the_same_rows(ref8):
