@@ -219,19 +219,25 @@ def traces(cfg: MCConfig, dist, base_key, seeds) -> closedloop.Trace:
     return _traces_jit(cfg, dist, base_key, jnp.asarray(seeds))
 
 
+CHECK_RUNS = 8  # runs whose QPs are rebuilt and checked together: 3,520 dense QPs, about 0.3 GB
+
+
 def check_runs(sim: closedloop.SimConfig, res: SeedResult, idx) -> np.ndarray:
-    """Every QP of the runs ``idx`` of a batch's results against ProxSuite: the QPs rebuilt from
-    their recorded poses and MPC states in one JAX call, then ``check.check_many``.
-    Returns err_inf, (len(idx), steps)."""
+    """Every QP of the runs ``idx`` of a batch's results against ProxSuite: the QPs of up to
+    ``CHECK_RUNS`` runs at a time rebuilt from their recorded poses and MPC states in one JAX
+    call, then ``check.check_many``. A whole batch of 64 in one piece (28,160 dense QPs) took the
+    main job to 5.9 GB peak RSS. Returns err_inf, (len(idx), steps)."""
     idx = np.asarray(idx, dtype=np.int64)
-    qp_x = np.asarray(res.qp_x)[idx]
-    runs, steps = qp_x.shape[:2]
-    if runs == 0:
-        return np.zeros((0, steps))
-    q = closedloop.qp_data_from_states(sim, np.asarray(res.s)[idx], np.asarray(res.v)[idx])
-    out = check.check_many(q, qp_x.reshape(runs * steps, -1), np.asarray(res.qp_relaxed)[idx].reshape(-1),
-                           penalty=sim.qp.penalty)
-    return out["err_inf"].reshape(runs, steps)
+    steps = np.asarray(res.qp_x).shape[1]
+    errs = [np.zeros((0, steps))]
+    for lo in range(0, idx.size, CHECK_RUNS):
+        part = idx[lo:lo + CHECK_RUNS]
+        qp_x = np.asarray(res.qp_x)[part]
+        q = closedloop.qp_data_from_states(sim, np.asarray(res.s)[part], np.asarray(res.v)[part])
+        out = check.check_many(q, qp_x.reshape(part.size * steps, -1),
+                               np.asarray(res.qp_relaxed)[part].reshape(-1), penalty=sim.qp.penalty)
+        errs.append(out["err_inf"].reshape(part.size, steps))
+    return np.concatenate(errs)
 
 
 def ci95_mean(x: np.ndarray) -> tuple[float, float]:

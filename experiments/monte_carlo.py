@@ -202,6 +202,8 @@ def _describe(name, x, ci95):
                 max=x.max(), ci95_low=lo, ci95_high=hi)
 
 
+MAX_PENDING_CHECKS = 2  # batches waiting for (or in) the ProxSuite check while the next JAX batch runs
+
 OUTPUTS = ("per_seed.csv", "summary.csv", "cte_time.csv", "config.json", "traces.npz", "cte_time.png",
            "cte_hist.png", "paths_3d.png")
 
@@ -295,6 +297,8 @@ def main(argv=None):
             paths_s = res.s[:k_paths].copy()
         to_check = [i for i in range(n) if seeds[i] - args.seed_start < n_check and not b["diverged"][i]]
         if to_check:
+            if len(pending) >= MAX_PENDING_CHECKS:  # memory bounded by the batch: the check sets the pace
+                pending.pop(0).result()
             pending.append(pool.submit(check_and_save, lo, b, res, to_check))
         else:
             store.save(lo, b)

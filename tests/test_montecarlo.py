@@ -108,6 +108,20 @@ def test_check_finds_a_planted_error():
     np.testing.assert_allclose(res["err_inf"][4], 1e-3, rtol=1e-3)
 
 
+def test_check_runs_in_pieces_keeps_each_error_in_its_run(monkeypatch):
+    # the check rebuilds and solves CHECK_RUNS runs at a time (memory); here 2, so runs 0, 1 | 2
+    monkeypatch.setattr(montecarlo, "CHECK_RUNS", 2)
+    res = jax.tree.map(np.asarray, montecarlo.run_batch(CFG, DIST, KEY, jnp.arange(3)))
+    qp_x = res.qp_x.copy()
+    qp_x[0, 1, 3] += 1e-3
+    qp_x[2, 2, 0] += 2e-3
+    err = montecarlo.check_runs(SIM, res._replace(qp_x=qp_x), [0, 1, 2])
+    assert err.shape == (3, SIM.steps)
+    # CFG's 20 % added-mass errors relax or leave unconverged QPs from step 3 on; steps 0-2 are exact
+    assert [tuple(i) for i in np.argwhere(err[:, :3] > 1e-6)] == [(0, 1), (2, 2)]
+    np.testing.assert_allclose([err[0, 1], err[2, 2]], [1e-3, 2e-3], rtol=1e-3)
+
+
 def test_ci95_is_the_normal_interval():
     x = np.random.default_rng(0).normal(size=50)
     lo, hi = montecarlo.ci95_mean(x)
