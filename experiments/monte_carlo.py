@@ -203,6 +203,10 @@ def _describe(name, x, ci95):
 
 
 MAX_PENDING_CHECKS = 2  # batches waiting for (or in) the ProxSuite check while the next JAX batch runs
+# Threads checking a batch's pieces (montecarlo.CHECK_RUNS runs each). The QP rebuild and NumPy's matmuls release
+# the GIL, ProxSuite's solve does not: two threads ran the default 1,000-seed job in 143.3 s against 160.4 s with
+# one (two worker processes: 145.8 s)
+CHECK_THREADS = 2
 
 OUTPUTS = ("per_seed.csv", "summary.csv", "cte_time.csv", "config.json", "traces.npz", "cte_time.png",
            "cte_hist.png", "paths_3d.png")
@@ -256,10 +260,11 @@ def main(argv=None):
     t0 = time.time()
     done = {}  # first seed of a batch -> its arrays (batch_arrays, plus the check)
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)  # ProxSuite overlaps the next JAX batch
+    pieces = concurrent.futures.ThreadPoolExecutor(max_workers=CHECK_THREADS)  # a batch's check, in pieces
     pending = []
 
     def check_and_save(lo, b, res, idx):
-        err = montecarlo.check_runs(sim, res, idx)
+        err = montecarlo.check_runs(sim, res, idx, pieces)
         b["check_seed"] = b["seed"][np.asarray(idx, dtype=np.int64)]
         # to 1e-12, the reference's own accuracy (eps_abs): ProxSuite's last bits depend on its
         # memory layout, which differs between processes; a resumed run must give the same tables
@@ -306,6 +311,7 @@ def main(argv=None):
     for fut in pending:
         fut.result()
     pool.shutdown()
+    pieces.shutdown()
     bar.close()
     if args.num_processes > 1:
         done = runstore.gather(done)  # every process's batches, on every process

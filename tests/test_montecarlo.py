@@ -1,5 +1,6 @@
 """Monte Carlo engine and CLI: determinism across batching, agreement with the core loop, checks, outputs."""
 
+import concurrent.futures
 import dataclasses
 import os
 import subprocess
@@ -117,7 +118,11 @@ def test_check_runs_in_pieces_keeps_each_error_in_its_run(monkeypatch):
     qp_x[2, 2, 0] += 2e-3
     err = montecarlo.check_runs(SIM, res._replace(qp_x=qp_x), [0, 1, 2])
     assert err.shape == (3, SIM.steps)
-    # CFG's 20 % added-mass errors relax or leave unconverged QPs from step 3 on; steps 0-2 are exact
+    # CFG's 20 % added-mass errors relax or leave unconverged QPs from step 3 on; steps 0-2 are exact.
+    # (ProxSuite's answers to those ill-posed ones change with the calling thread, by up to 0.2.)
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:  # monte_carlo.py's threads: the same errors
+        np.testing.assert_array_equal(montecarlo.check_runs(SIM, res._replace(qp_x=qp_x), [0, 1, 2], pool)[:, :3],
+                                      err[:, :3])
     assert [tuple(i) for i in np.argwhere(err[:, :3] > 1e-6)] == [(0, 1), (2, 2)]
     np.testing.assert_allclose([err[0, 1], err[2, 2]], [1e-3, 2e-3], rtol=1e-3)
 
