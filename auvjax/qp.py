@@ -56,6 +56,7 @@ class Settings(NamedTuple):
     polish_active: int = 32  # box entries the range-space polish (known H^-1) can hold active
     polish_first: tuple[int, int] | None = (12, 2)  # range-space polish: (box, rows) tried first; the
     # (polish_active, polish_rows) one runs only where the guessed active set does not fit (None: always)
+    polish_mid: tuple[int, int] | None = (28, 4)  # a (box, rows) tier between the two (None: none)
     polish_rounds: int = 3  # active-set rounds per polish: the ADMM guess, then primal-dual updates
     polish_every: int = 25  # polish after every this many ADMM iterations (0: once, after all of them)
     early_exit: bool = True  # stop at the first accepted polish (a while loop: reverse-mode AD needs False)
@@ -363,25 +364,35 @@ def _accept(qp, ops, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sig
 
 
 def _polish_tiers(qp, ops, args, settings: Settings, tol, scale_p, scale_d):
-    """The range-space polish, first with the small (box, rows) capacity ``polish_first``; the
-    full-size one only where the guessed active set did not fit. Its Gauss-Jordan inverse costs
-    about k^2 per step over k steps, and most MPC QPs here have under 8 active entries (README).
-    early_exit: the full-size one is a while loop run at most once (under vmap: once, masked, when
-    any lane needs it); otherwise both run and the full-size result is selected where needed."""
-    def big(args):
-        return _polish_range(qp, ops, *args, settings.polish_active, settings.polish_rows, tol, scale_p, scale_d)[:4]
+    """The range-space polish, first with the small (box, rows) capacity ``polish_first``, then
+    ``polish_mid``, then the full (polish_active, polish_rows) one, each only where the guessed active
+    set did not fit the one before. Its Gauss-Jordan inverse costs about k^2 per step over k steps, and
+    most MPC QPs here have under 8 active entries (README)."""
+    def tier(a, kb, kr):
+        return _polish_range(qp, ops, *a, kb, kr, tol, scale_p, scale_d)  # x, y_box, y_c, ok, fits
 
-    if settings.polish_first is None:
-        return big(args)
-    *small, fits = _polish_range(qp, ops, *args, *settings.polish_first, tol, scale_p, scale_d)
-    if settings.early_exit:
+    tiers = [t for t in (settings.polish_first, settings.polish_mid) if t is not None]
+    tiers.append((settings.polish_active, settings.polish_rows))
+    out = tier(args, *tiers[0])
+    for t in tiers[1:]:
+        out = _escalate(out, args, lambda a, t=t: tier(a, *t), settings.early_exit)
+    return out[:4]
+
+
+def _escalate(out, args, fn, early_exit):
+    """out (x, y_box, y_c, ok, fits) replaced by fn(args) where its active set did not fit. early_exit:
+    a while loop run at most once (under vmap: once, masked, when any lane needs it); otherwise fn
+    always runs and is selected where needed."""
+    if not early_exit:
+        return jax.tree.map(lambda a, b: jnp.where(out[4], a, b), tuple(out), tuple(fn(args)))
+
+    def body(c):
         # the barrier ties the inputs to the carry: XLA would otherwise hoist the loop-invariant
         # body out of the loop and run it always
-        def body(c):
-            a, _ = jax.lax.optimization_barrier((args[:-1], c))  # args[-1]: mu, static
-            return (*big((*a, args[-1])), jnp.array(True))
-        return jax.lax.while_loop(lambda c: ~c[4], body, (*small, fits))[:4]
-    return jax.tree.map(lambda a, b: jnp.where(fits, a, b), tuple(small), big(args))
+        a, _ = jax.lax.optimization_barrier((args[:-1], c))  # args[-1]: mu, static
+        return (*fn((*a, args[-1])), jnp.array(True))
+
+    return jax.lax.while_loop(lambda c: ~c[5], body, (*out, out[4]))[:5]
 
 
 def _polish_range(qp, ops, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, kb, kr, tol, scale_p, scale_d):

@@ -204,3 +204,53 @@ def test_gradient_through_solver_matches_finite_differences(batch):
     np.testing.assert_allclose(np.asarray(g[:4]), fd, atol=1e-6)
     g_fwd = jax.jacfwd(lambda f: jnp.sum(qp.solve(q._replace(f=f), SETTINGS).x))(q.f)  # early exit
     np.testing.assert_allclose(np.asarray(g_fwd[:4]), fd, atol=1e-6)
+
+
+def _box_active_qp(rng, n, k, m=4):
+    """A QP with exactly k box bounds active at its known optimum x* (KKT built in: f = -H x* - y_box,
+    multipliers of the right sign and 0.5 or more), rows far from their bounds."""
+    A = rng.normal(size=(n, n))
+    H = A @ A.T / n + np.eye(n)
+    lb, ub = -np.ones(n), np.ones(n)
+    x = rng.uniform(-0.5, 0.5, size=n)
+    y = np.zeros(n)
+    on = rng.choice(n, size=k, replace=False)
+    up = rng.random(k) < 0.5
+    x[on] = np.where(up, 1.0, -1.0)
+    y[on] = np.where(up, 1.0, -1.0) * rng.uniform(0.5, 2.0, size=k)
+    C = rng.normal(size=(m, n)) / np.sqrt(n)
+    l, u = C @ x - 10.0, C @ x + 10.0
+    return [H, -H @ x - y, C, l, u, lb, ub], x
+
+
+def _tiered(q, settings):
+    """qp.solve with the range-space polish (known H^-1), which is where the polish tiers live."""
+    ops = qp.dense_operators(q, settings)._replace(hinv=jnp.linalg.inv(q.H))
+    return qp.solve(q, settings, None, ops)
+
+
+_solve_tiered = jax.jit(_tiered, static_argnums=1)
+
+
+@pytest.mark.parametrize("early_exit", [True, False])
+def test_polish_tiers_escalate_to_the_first_that_holds_the_active_set(early_exit):
+    # 20 active bounds: more than the small tier holds, fewer than the middle one; 30: more than that
+    rng = np.random.default_rng(7)
+    base = dict(iters_cold=400, polish_every=400, early_exit=early_exit, polish_first=(4, 1))
+    for k, mid_holds in ((20, True), (30, False)):
+        data, x_star = _box_active_qp(rng, 40, k)
+        q = qp.QP(*(jnp.asarray(a) for a in data))
+        # the full tier too small: only the middle one can polish the 20-bound QP
+        r = _solve_tiered(q, qp.Settings(**base, polish_mid=(24, 2), polish_active=8, polish_rows=1))
+        assert bool(r.polished) == mid_holds
+        if mid_holds:
+            np.testing.assert_allclose(np.asarray(r.x), x_star, atol=1e-9)
+        r = _solve_tiered(q, qp.Settings(**base, polish_mid=None, polish_active=8, polish_rows=1))
+        assert not bool(r.polished)  # no middle tier: nothing holds 20 (or 30) active bounds
+        # with a full tier that holds 30, every QP is polished to the optimum, whatever tier ran
+        r = _solve_tiered(q, qp.Settings(**base, polish_mid=(24, 2), polish_active=36, polish_rows=4))
+        assert bool(r.polished)
+        np.testing.assert_allclose(np.asarray(r.x), x_star, atol=1e-9)
+        ref, status, _ = check.reference(*data)
+        assert status == "PROXQP_SOLVED"
+        np.testing.assert_allclose(np.asarray(r.x), ref, atol=1e-8)  # ProxSuite to eps 1e-12
