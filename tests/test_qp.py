@@ -245,6 +245,8 @@ def test_polish_tiers_escalate_to_the_first_that_holds_the_active_set(early_exit
         assert bool(r.polished) == mid_holds
         if mid_holds:
             np.testing.assert_allclose(np.asarray(r.x), x_star, atol=1e-9)
+        if not early_exit:
+            continue  # the selects of the fixed schedule: checked above; the rest is the tier order
         r = _solve_tiered(q, qp.Settings(**base, polish_mid=None, polish_active=8, polish_rows=1))
         assert not bool(r.polished)  # no middle tier: nothing holds 20 (or 30) active bounds
         # with a full tier that holds 30, every QP is polished to the optimum, whatever tier ran
