@@ -222,30 +222,22 @@ def traces(cfg: MCConfig, dist, base_key, seeds) -> closedloop.Trace:
 CHECK_RUNS = 4  # runs whose QPs are rebuilt and checked together: 1,760 dense QPs, about 0.15 GB
 
 
-def check_runs(sim: closedloop.SimConfig, res: SeedResult, idx, pool=None) -> np.ndarray:
+def check_runs(sim: closedloop.SimConfig, res: SeedResult, idx) -> np.ndarray:
     """Every QP of the runs ``idx`` of a batch's results against ProxSuite: the QPs of up to
     ``CHECK_RUNS`` runs at a time rebuilt from their recorded poses and MPC states in one JAX
     call, then ``check.check_many``. A whole batch of 64 in one piece (28,160 dense QPs) took the
-    main job to 5.9 GB peak RSS. ``pool``: an executor to run the pieces in (``monte_carlo.py``: two
-    threads; the rebuild and NumPy's matmuls release the GIL, ProxSuite does not). Returns err_inf,
-    (len(idx), steps)."""
+    main job to 5.9 GB peak RSS. Returns err_inf, (len(idx), steps)."""
     idx = np.asarray(idx, dtype=np.int64)
     steps = np.asarray(res.qp_x).shape[1]
-    pieces = [(sim, *(np.asarray(a)[idx[lo:lo + CHECK_RUNS]] for a in (res.s, res.v, res.qp_x, res.qp_relaxed)))
-              for lo in range(0, idx.size, CHECK_RUNS)]
-    if pool is None:
-        errs = [check_piece(*p) for p in pieces]
-    else:
-        errs = [f.result() for f in [pool.submit(check_piece, *p) for p in pieces]]
-    return np.concatenate([np.zeros((0, steps))] + errs)
-
-
-def check_piece(sim: closedloop.SimConfig, s, v, qp_x, relaxed) -> np.ndarray:
-    """err_inf (runs, steps) of a few runs' QPs: rebuilt from poses s and MPC states v, then checked."""
-    runs, steps = qp_x.shape[:2]
-    q = closedloop.qp_data_from_states(sim, s, v)
-    out = check.check_many(q, qp_x.reshape(runs * steps, -1), relaxed.reshape(-1), penalty=sim.qp.penalty)
-    return out["err_inf"].reshape(runs, steps)
+    errs = [np.zeros((0, steps))]
+    for lo in range(0, idx.size, CHECK_RUNS):
+        part = idx[lo:lo + CHECK_RUNS]
+        qp_x = np.asarray(res.qp_x)[part]
+        q = closedloop.qp_data_from_states(sim, np.asarray(res.s)[part], np.asarray(res.v)[part])
+        out = check.check_many(q, qp_x.reshape(part.size * steps, -1),
+                               np.asarray(res.qp_relaxed)[part].reshape(-1), penalty=sim.qp.penalty)
+        errs.append(out["err_inf"].reshape(part.size, steps))
+    return np.concatenate(errs)
 
 
 def ci95_mean(x: np.ndarray) -> tuple[float, float]:

@@ -202,11 +202,11 @@ def _describe(name, x, ci95):
                 max=x.max(), ci95_low=lo, ci95_high=hi)
 
 
-MAX_PENDING_CHECKS = 2  # batches waiting for (or in) the ProxSuite check while the next JAX batch runs
-# Threads checking a batch's pieces (montecarlo.CHECK_RUNS runs each). The QP rebuild and NumPy's matmuls release
-# the GIL, ProxSuite's solve does not: two threads ran the default 1,000-seed job in 143.3 s against 160.4 s with
-# one (two worker processes: 145.8 s)
+# Threads checking batches (each in pieces of montecarlo.CHECK_RUNS runs) while the next JAX batch runs. The QP
+# rebuild and NumPy's matmuls release the GIL, ProxSuite's solve does not: two threads ran the default 1,000-seed
+# job faster than one (143.3 against 160.4 s; two worker processes: 145.8 s)
 CHECK_THREADS = 2
+MAX_PENDING_CHECKS = CHECK_THREADS + 1  # batches in or waiting for the check: memory bounded by the batch
 
 OUTPUTS = ("per_seed.csv", "summary.csv", "cte_time.csv", "config.json", "traces.npz", "cte_time.png",
            "cte_hist.png", "paths_3d.png")
@@ -259,12 +259,11 @@ def main(argv=None):
 
     t0 = time.time()
     done = {}  # first seed of a batch -> its arrays (batch_arrays, plus the check)
-    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)  # ProxSuite overlaps the next JAX batch
-    pieces = concurrent.futures.ThreadPoolExecutor(max_workers=CHECK_THREADS)  # a batch's check, in pieces
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=CHECK_THREADS)  # overlaps the next JAX batch
     pending = []
 
     def check_and_save(lo, b, res, idx):
-        err = montecarlo.check_runs(sim, res, idx, pieces)
+        err = montecarlo.check_runs(sim, res, idx)
         b["check_seed"] = b["seed"][np.asarray(idx, dtype=np.int64)]
         # to 1e-12, the reference's own accuracy (eps_abs): ProxSuite's last bits depend on its
         # memory layout, which differs between processes; a resumed run must give the same tables
@@ -302,7 +301,7 @@ def main(argv=None):
             paths_s = res.s[:k_paths].copy()
         to_check = [i for i in range(n) if seeds[i] - args.seed_start < n_check and not b["diverged"][i]]
         if to_check:
-            if len(pending) >= MAX_PENDING_CHECKS:  # memory bounded by the batch: the check sets the pace
+            if len(pending) >= MAX_PENDING_CHECKS:  # the check sets the pace
                 pending.pop(0).result()
             pending.append(pool.submit(check_and_save, lo, b, res, to_check))
         else:
@@ -311,7 +310,6 @@ def main(argv=None):
     for fut in pending:
         fut.result()
     pool.shutdown()
-    pieces.shutdown()
     bar.close()
     if args.num_processes > 1:
         done = runstore.gather(done)  # every process's batches, on every process

@@ -123,9 +123,9 @@ def test_check_runs_in_pieces_keeps_each_error_in_its_run(monkeypatch):
     # (ProxSuite's answers to those ill-posed ones change with the calling thread, by up to 0.2.)
     assert [tuple(i) for i in np.argwhere(err[:, :3] > 1e-6)] == [(0, 1), (1, 2)]
     np.testing.assert_allclose([err[0, 1], err[1, 2]], [1e-3, 2e-3], rtol=1e-3)
-    with concurrent.futures.ThreadPoolExecutor(2) as pool:  # monte_carlo.py's threads: the same errors
-        np.testing.assert_array_equal(montecarlo.check_runs(SIM, res._replace(qp_x=qp_x), [0, 2], pool)[:, :3],
-                                      err[:, :3])
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:  # monte_carlo.py checks in threads: the same errors
+        np.testing.assert_array_equal(pool.submit(montecarlo.check_runs, SIM, res._replace(qp_x=qp_x), [0, 2])
+                                      .result()[:, :3], err[:, :3])
 
 
 def test_ci95_is_the_normal_interval():
