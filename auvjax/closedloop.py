@@ -19,6 +19,14 @@ INVERSIONS = ("stage", "hold")
 CONTROLLERS = ("paper", "innerloop", "attitude")
 
 
+# The solver settings for the MPC QPs: ADMM penalty rho = 0.05 instead of the generic 0.1. After 25
+# warm-started iterations the guessed active set is then right more often (first polish round
+# accepted for 79 % of the QPs against 62 %), so an 8-lane group runs fewer polish rounds: 1.07-1.11x
+# the closed loop (README Performance). Lower rho guesses too many bounds (0.02-0.03: more escalations
+# and unconverged QPs).
+MPC_QP = qp.Settings(rho=0.05)
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Everything that fixes shapes or code paths (static under ``jit``).
@@ -53,7 +61,7 @@ class SimConfig:
     plant: str = "kinematic"
     inversion: str = "stage"
     substeps: int = 10
-    qp: qp.Settings = qp.Settings()
+    qp: qp.Settings = MPC_QP
     n_steps: int | None = None  # None: the trajectory's duration / T
     dtype: str = "float64"
     cold_steps: int = 2  # first steps solved with qp.iters_cold (start-up transient, no useful warm start)

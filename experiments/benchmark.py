@@ -195,9 +195,9 @@ def _setup_jax(device):
 
 
 def _sim(plant, dtype, steps, qp_iters):
-    from auvjax import closedloop, qp
+    from auvjax import closedloop
 
-    return closedloop.SimConfig(plant=plant, dtype=dtype, n_steps=steps, qp=qp.Settings(iters=qp_iters))
+    return closedloop.SimConfig(plant=plant, dtype=dtype, n_steps=steps, qp=closedloop.MPC_QP._replace(iters=qp_iters))
 
 
 def run_config(spec: dict) -> dict:

@@ -235,12 +235,12 @@ def main(argv=None):
     import proxsuite
     from tqdm import tqdm
 
-    from auvjax import closedloop, disturbances, io, montecarlo, qp, runstore, trajectories
+    from auvjax import closedloop, disturbances, io, montecarlo, runstore, trajectories
     from auvjax.params import FALCON
 
     traj, dist = trajectories.get(args.trajectory), disturbances.parse(args.disturbance)
     sim = closedloop.SimConfig(trajectory=traj, plant=args.plant, dtype=args.dtype, n_steps=args.steps,
-                               qp=qp.Settings(iters=args.qp_iters), controller=args.controller)
+                               qp=closedloop.MPC_QP._replace(iters=args.qp_iters), controller=args.controller)
     width = cli.vector_width(args.vector_width, args.batch_size)
     cfg = montecarlo.MCConfig(sim=sim, param_error=perr, vector_width=width,
                               loss_threshold_m=args.loss_threshold)

@@ -145,10 +145,11 @@ def validate(a):
 
 
 def sim_config(a, controller):
-    from auvjax import closedloop, qp, trajectories
+    from auvjax import closedloop, trajectories
 
     return closedloop.SimConfig(trajectory=trajectories.get(a.trajectory), plant=a.plant, dtype=a.dtype,
-                                n_steps=a.steps, qp=qp.Settings(iters=a.qp_iters), qp_structure=not a.dense_qp,
+                                n_steps=a.steps, qp=closedloop.MPC_QP._replace(iters=a.qp_iters),
+                                qp_structure=not a.dense_qp,
                                 controller=controller, inner_gain=a.inner_gain, q_att=a.q_att, q_rate=a.q_rate)
 
 

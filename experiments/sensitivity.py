@@ -210,11 +210,11 @@ def main(argv=None):
     import pandas as pd
     from tqdm import tqdm
 
-    from auvjax import closedloop, disturbances, io, montecarlo, qp, trajectories
+    from auvjax import closedloop, disturbances, io, montecarlo, trajectories
     from auvjax import sensitivity as sens
 
     sim_kw = dict(trajectory=trajectories.get(args.trajectory), plant=args.plant, dtype=args.dtype,
-                  n_steps=args.steps, qp=qp.Settings(iters=args.qp_iters))
+                  n_steps=args.steps, qp=closedloop.MPC_QP._replace(iters=args.qp_iters))
     if not getattr(args, "full_runs", True):  # oat, sobol: skip the rest of a lost run (its J is the threshold)
         sim_kw["stop_lost_m"] = args.loss_threshold
     if "controller" in {f.name for f in dataclasses.fields(closedloop.SimConfig)}:
