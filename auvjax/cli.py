@@ -37,8 +37,8 @@ the option's name):
   coefficient or group, malformed item, fraction outside [0, 1)
 - ``count_or_all(option, value) -> "all" | "none" | int``: e.g. ``--check``
 - ``seed_range(seed_start, seeds)``: seed indices must fit the 32-bit ``fold_in`` data
-- ``vector_width(width, batch_size) -> int``: --vector-width 0 resolved (the largest of 8, 4, 2, 1
-  dividing the batch)
+- ``vector_width(width, batch_size) -> int``: --vector-width 0 resolved (the largest of 16, 8, 4, 2,
+  1 dividing the batch)
 - ``options(args, exclude=OUTPUT_ONLY) -> dict``: the options that define a run (everything but
   where and how outputs are shown: --out, --quiet, --overwrite, --resume, --no-figures,
   --save-traces, and the process layout --coordinator, --num-processes, --process-id, --cpu-devices);
@@ -123,10 +123,11 @@ def add_devices_option(parser) -> None:
 
 
 def vector_width(width: int, batch_size: int) -> int:
-    """--vector-width 0: the largest of 8, 4, 2, 1 that divides the batch. Eight seeds in one vmap
-    ran the main job 1.8x faster than one on the 2-core CPU (README, Performance); a function of
-    the options alone, so a resumed run keeps its width and its rows stay bit-identical."""
-    return width or math.gcd(batch_size, 8)
+    """--vector-width 0: the largest of 16, 8, 4, 2, 1 that divides the batch. Eight seeds in one
+    vmap ran the main job 1.8x faster than one on the 2-core CPU, sixteen 1.06-1.10x faster than
+    eight (README, Performance); a function of the options alone, so a resumed run keeps its width
+    and its rows stay bit-identical."""
+    return width or math.gcd(batch_size, 16)
 
 
 def use_cpu_devices(n: int) -> int:

@@ -102,7 +102,7 @@ def build_parser():
     p.add_argument("--roofline-width", type=int, default=None, help="S of the (S, 60) x (60, 60) roofline (1024)")
     p.add_argument("--repeats", type=int, default=None, help="timed runs per configuration when one is short (3)")
     p.add_argument("--qp-iters", type=int, default=100, help="ADMM iteration budget per warm-started QP")
-    p.add_argument("--vector-width", type=int, default=8,
+    p.add_argument("--vector-width", type=int, default=16,
                    help="seeds vmapped together on a device; a batch's share of a device is lax.map over such "
                         "chunks (the largest width up to this that divides it); 0: the share is one vmap")
     p.add_argument("--parts", default=",".join(PARTS), help=f"what to run, comma-separated from {','.join(PARTS)}")

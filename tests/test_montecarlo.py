@@ -60,8 +60,8 @@ def test_vmapped_seeds_do_not_depend_on_their_neighbours(ref8):
         np.testing.assert_allclose(x[:8][healthy], ref8[f][healthy], rtol=0, atol=1e-9, err_msg=f)
 
 
-def test_auto_vector_width_is_the_largest_of_8_4_2_1_dividing_the_batch():
-    assert [cli.vector_width(0, b) for b in (64, 12, 6, 3, 1)] == [8, 4, 2, 1, 1]
+def test_auto_vector_width_is_the_largest_of_16_8_4_2_1_dividing_the_batch():
+    assert [cli.vector_width(0, b) for b in (64, 24, 12, 6, 3, 1)] == [16, 8, 4, 2, 1, 1]
     assert cli.vector_width(5, 10) == 5  # an explicit width is kept
 
 
