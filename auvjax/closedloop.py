@@ -21,9 +21,9 @@ CONTROLLERS = ("paper", "innerloop", "attitude")
 
 # The solver settings for the MPC QPs: ADMM penalty rho = 0.05 instead of the generic 0.1. After 25
 # warm-started iterations the guessed active set is then right more often (first polish round
-# accepted for 79 % of the QPs against 62 %), so an 8-lane group runs fewer polish rounds: 1.07-1.11x
-# the closed loop (README Performance). Lower rho guesses too many bounds (0.02-0.03: more escalations
-# and unconverged QPs).
+# accepted for 79 % of the lanes' QPs against 62 %), so a vmapped group runs fewer polish rounds:
+# 1.05-1.13x the closed loop (README Performance). Lower rho guesses too many bounds (0.02-0.03: more
+# escalations and unconverged QPs).
 MPC_QP = qp.Settings(rho=0.05)
 
 
