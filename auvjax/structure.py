@@ -74,10 +74,6 @@ def _constants(cfg: MPCConfig, rho: float, sigma: float):
                 mu_l=mu_l, mu_a=mu_a, Hinv=np.linalg.inv(H))
 
 
-def supported(cfg: MPCConfig) -> bool:
-    return _constants(cfg, 0.1, 1e-6) is not None
-
-
 def _inv3(A):
     """Inverses of a stack (..., 3, 3) by the adjugate (elementwise: fast under vmap)."""
     a, b, c = A[..., 0, 0], A[..., 0, 1], A[..., 0, 2]

@@ -69,8 +69,8 @@ def build_parser():
     p.add_argument("--vector-width", type=int, default=0,
                    help="seeds vmapped together inside a batch (must divide --batch-size); 0: the largest of 16, 8, "
                         "4, 2, 1 that divides it (8 was 1.8x faster than 1 on the 2-core CPU, 16 1.06-1.10x "
-                        "faster than 8). A seed's row is "
-                        "bit-identical in any run of the same width; other widths agree to about 1e-12")
+                        "faster than 8). A seed's row is bit-identical in any run of the same width; other "
+                        "widths agree to about 1e-12")
     p.add_argument("--save-traces", type=int, default=0, help="keep full time series of the first K seeds (traces.npz)")
     p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole trajectory)")
     cli.add_devices_option(p)
