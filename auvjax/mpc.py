@@ -109,6 +109,21 @@ def _attitude_terms(cost: AttitudeCost, N: int, s, free, Bbar):
     return dH, df
 
 
+def free_response_and_gradient(cfg: MPCConfig, trajectory, s, v_prev, k):
+    """Abar X (eq. 29 with U = 0, (12N,)) and f = 2 Bbar' Qbar_x (Abar X - Xbar_d) (eq. 49; Q_x (43)
+    picks the positions), from the block structure instead of the dense (12N, 12) Abar and (12N, 6N)
+    Bbar: stage i of Abar X is [s + i G T v(k-1); v(k-1)], and the position rows of Bbar are
+    Lw (x) [G1 T, 0], so f = 2 q_y (Lw' R) [G1 T, 0] with R the (N, 3) position residuals."""
+    N, T = cfg.N, cfg.T
+    Lw, _ = (jnp.asarray(a, s.dtype) for a in _toeplitz(N))
+    GT = model.J(s) * T
+    steps = jnp.arange(1, N + 1, dtype=s.dtype)[:, None]
+    free = jnp.concatenate([s[None, :] + steps * (GT @ v_prev)[None, :], jnp.broadcast_to(v_prev, (N, 6))], axis=1)
+    R = free[:, :3] - reference_horizon(cfg, trajectory, k, s.dtype)  # (N, 3)
+    f = 2.0 * cfg.qy * ((Lw.T @ R) @ GT[:3, :])
+    return free.reshape(-1), f.reshape(-1)
+
+
 def build_qp(cfg: MPCConfig, trajectory, s, v_prev, k, attitude: AttitudeCost | None = None) -> qp.QP:
     """QP (49) at sampling instant k for X(k) = [s; v_prev]: cost (44), constraints (32)-(37).
 
@@ -118,13 +133,8 @@ def build_qp(cfg: MPCConfig, trajectory, s, v_prev, k, attitude: AttitudeCost | 
     """
     dtype = s.dtype
     N = cfg.N
-    Abar, Bbar = prediction_matrices(cfg, s)
-    X = jnp.concatenate([s, v_prev])
-    free = Abar @ X  # eq. (29) with U = 0, (12N,)
-    Yd = reference_horizon(cfg, trajectory, k, dtype)  # (N, 3)
-    # eq. (49): f = 2 Bbar' Qbar_x (Abar X - Xbar_d); Q_x (43) picks the positions.
-    pos = np.concatenate([np.arange(3) + 12 * i for i in range(N)])
-    f = 2.0 * cfg.qy * Bbar[pos].T @ (free[pos] - Yd.reshape(-1))
+    _, Bbar = prediction_matrices(cfg, s)  # dense Bbar only for C and the attitude terms (unused: XLA drops it)
+    free, f = free_response_and_gradient(cfg, trajectory, s, v_prev, k)
     rows = constraint_rows(cfg)
     sel = np.concatenate([np.asarray(rows) + 12 * i for i in range(N)])
     Xmin = jnp.asarray(np.tile(np.asarray(cfg.X_min)[list(rows)], N), dtype)

@@ -77,7 +77,9 @@ class Operators(NamedTuple):
     Scaled variables xs = x / d, scaled rows e * (C x); the operators act on the scaled problem:
     kinv(r) = (Hs + (sigma + rho) I + rho Cs'Cs)^-1 r with Hs = D H D, Cs = E C D;
     cs(x) = Cs x; cst(y) = Cs' y. hinv: H^-1 (original units) for the range-space polish, or
-    None for the dense KKT polish. ``dense_operators`` builds them for any QP.
+    None for the dense KKT polish; rows(idx): the rows C[idx] (original units), which the range-space
+    polish then reads instead of qp.C, so that a caller's dense C can go unbuilt. ``dense_operators``
+    builds them for any QP.
     """
 
     d: jax.Array
@@ -86,6 +88,7 @@ class Operators(NamedTuple):
     cs: Callable
     cst: Callable
     hinv: jax.Array | None = None
+    rows: Callable | None = None  # rows(idx) = C[idx] (k, n) without the dense C (None: index qp.C)
 
 
 class Result(NamedTuple):
@@ -411,7 +414,7 @@ def _polish_range(qp, ops, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, 
     iR, eR = _compact(row, kr, dtype)
     f_p = f + _ctx(ops, sat_sign * mu)  # saturated rows: the penalty's slope
     Hf = hinv @ f_p
-    CR = C[iR] * eR[:, None]
+    CR = (C[iR] if ops.rows is None else ops.rows(iR)) * eR[:, None]
     HCt = hinv @ CR.T  # (n, kr)
     bB = eB * jnp.where(box_lo[iB], lb[iB], ub[iB])
     bR = eR * jnp.where(row_lo[iR], jnp.where(jnp.isfinite(l[iR]), l[iR], 0.0),

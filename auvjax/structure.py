@@ -70,7 +70,10 @@ def _constants(cfg: MPCConfig, rho: float, sigma: float):
     M_a, mu_a = group(blocks[3], d[3], e_v[3], e_a)
     e = np.concatenate([e_z[None], np.broadcast_to(e_a, (3, N)), e_v]).T  # (N, 10): QP row order
     Z = np.zeros((N, N))
-    return dict(d=d.T, e=e, M=np.block([[M_l, Z], [Z, M_a]]), P=np.concatenate([T * Lw, L1]),
+    M, P = np.block([[M_l, Z], [Z, M_a]]), np.concatenate([T * Lw, L1])
+    # M' and P' as constants of their own: XLA:CPU sends a product with a transposed constant to a
+    # much slower kernel (15 against 2 us per ADMM iteration for P', 16-lane vmap; README Performance)
+    return dict(d=d.T, e=e, M=M, MT=np.ascontiguousarray(M.T), P=P, PT=np.ascontiguousarray(P.T),
                 mu_l=mu_l, mu_a=mu_a, Hinv=np.linalg.inv(H))
 
 
@@ -94,7 +97,7 @@ def operators(cfg: MPCConfig, s, settings: qp.Settings) -> qp.Operators | None:
     dtype = s.dtype
     N = cfg.N
     c = {name: jnp.asarray(v, dtype) for name, v in k.items()}
-    M, P, d, e = c["M"], c["P"], c["d"], c["e"]  # d (N, 6) and e (N, 10): the scaling as arrays
+    M, MT, P, PT, d, e = c["M"], c["MT"], c["P"], c["PT"], c["d"], c["e"]  # d (N, 6) and e (N, 10): the scaling as arrays
     g = model.G1(s[3:])[2, :][None, :]  # z row of the rotation (eq. 2), as (1, 3)
     G2 = model.G2(s[3:])  # eq. (3)
     inv_a = _inv3(jnp.eye(3, dtype=dtype)[None] + c["mu_a"][:, None, None] * (G2.T @ G2)[None])  # (N, 3, 3)
@@ -107,7 +110,7 @@ def operators(cfg: MPCConfig, s, settings: qp.Settings) -> qp.Operators | None:
         Y = M @ groups(r.reshape(N, 6))  # (mode, channel) of each group
         Yl = Y[:N] - (sm_l * jnp.sum(Y[:N] * g, axis=1))[:, None] * g
         Ya = jnp.sum(inv_a * Y[N:, None, :], axis=2)
-        X = M.T @ jnp.concatenate([Yl, Ya])
+        X = MT @ jnp.concatenate([Yl, Ya])
         return jnp.concatenate([X[:N], X[N:]], axis=1).reshape(-1)
 
     def cs(x):
@@ -121,6 +124,18 @@ def operators(cfg: MPCConfig, s, settings: qp.Settings) -> qp.Operators | None:
         Y = e * y.reshape(N, 10)
         lin = Y[:, :1] * g
         ang = jnp.sum(G2[None] * Y[:, 1:4, None], axis=1)
-        return (d * (P.T @ jnp.concatenate([jnp.concatenate([lin, ang], axis=1), Y[:, 4:]]))).reshape(-1)
+        return (d * (PT @ jnp.concatenate([jnp.concatenate([lin, ang], axis=1), Y[:, 4:]]))).reshape(-1)
 
-    return qp.Operators(d=d.reshape(-1), e=e.reshape(-1), kinv=kinv, cs=cs, cst=cst, hinv=c["Hinv"])
+    Lw, L1 = (jnp.asarray(a, dtype) for a in mpc._toeplitz(N))
+    Z6 = jnp.zeros((6, 6), dtype=dtype)
+    GTZ = jnp.concatenate([model.J(s) * cfg.T, Z6])  # the 12 x 6 blocks of Bbar (mpc.prediction_matrices)
+    ZI = jnp.concatenate([Z6, jnp.eye(6, dtype=dtype)])
+    sel = jnp.asarray(PAPER_ROWS)
+    R = len(PAPER_ROWS)
+
+    def rows(idx):  # C[idx] = Bbar[sel][idx], the same products and sum as its two Kronecker terms
+        i, q = idx // R, sel[idx % R]
+        blk = Lw[i][:, :, None] * GTZ[q][:, None, :] + L1[i][:, :, None] * ZI[q][:, None, :]
+        return blk.reshape(idx.shape[0], 6 * N)
+
+    return qp.Operators(d=d.reshape(-1), e=e.reshape(-1), kinv=kinv, cs=cs, cst=cst, hinv=c["Hinv"], rows=rows)
