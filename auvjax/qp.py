@@ -201,7 +201,9 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
         return v - y / rho, y
 
     def body(_, c):
-        xs, zb, zc, yb, yc, _, _ = c
+        # the iterate packed as (3, n) [xs; zb; yb] and (2, m) [zc; yc] (+ the multiplier steps when the rows
+        # are hard, for the certificate): one fused update per stack instead of one per vector (README Performance)
+        (xs, zb, yb), (zc, yc) = c[0], c[1]
         rhs = sigma * xs - fs + rho * zb - yb + ops.cst(rho * zc - yc)
         xt = ops.kinv(rhs)
         zct = ops.cs(xt)
@@ -212,7 +214,16 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
         zb_new = jnp.clip(vb, lbs, ubs)
         yb_new = rho * (vb - zb_new)
         zc_new, yc_new = prox_rows(wc + yc / rho)
-        return xs, zb_new, zc_new, yb_new, yc_new, yb_new - yb, yc_new - yc
+        out = (jnp.stack([xs, zb_new, yb_new]), jnp.stack([zc_new, yc_new]))
+        return out if soft else out + (yb_new - yb, yc_new - yc)
+
+    def admm(state, k):
+        """k ADMM iterations from the state tuple (xs, zb, zc, yb, yc, dyb, dyc)."""
+        xs, zb, zc, yb, yc, dyb, dyc = state
+        c = (jnp.stack([xs, zb, yb]), jnp.stack([zc, yc])) + (() if soft else (dyb, dyc))
+        c = jax.lax.fori_loop(0, k, body, c)
+        (xs, zb, yb), (zc, yc) = c[0], c[1]
+        return (xs, zb, zc, yb, yc) + ((dyb, dyc) if soft else c[2:])
 
     init = (xs0, zb0, zc0, yb0, yc0, jnp.zeros(n, dtype), jnp.zeros(m, dtype))
     u_fin = jnp.where(jnp.isfinite(u), u, 0.0)
@@ -263,7 +274,7 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
 
     def run_chunk(c):
         state, best, ok, it = c
-        state = jax.lax.fori_loop(0, chunk, body, state)
+        state = admm(state, chunk)
         if settings.polish:
             sol, ok_r = polish(state)
             take = ok_r & ~ok
