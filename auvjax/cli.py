@@ -130,11 +130,27 @@ def vector_width(width: int, batch_size: int) -> int:
     return width or math.gcd(batch_size, 16)
 
 
+# XLA:CPU compiles a while loop with no product, scatter or custom call into one kernel when its buffers
+# are small (1 kB by default); above that it dispatches every op of every iteration. Raised, the polish's
+# Gauss-Jordan inverses, the plant's RK4 sub-steps and the random-number loops run as one kernel each:
+# 43 % fewer dispatches per closed-loop step, 1.03-1.23x the kinematic loop, the same bits (README Performance).
+SMALL_LOOP_FLAG = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
+
+
+def fuse_small_loops() -> None:
+    """Before JAX starts: add ``SMALL_LOOP_FLAG`` to XLA_FLAGS unless it already sets backend extra options."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_extra_options" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {SMALL_LOOP_FLAG}".strip()
+
+
 def use_cpu_devices(n: int) -> int:
     """Before JAX starts: split the CPU into n XLA host devices (0: one per core) unless XLA_FLAGS
-    already sets a count. A closed-loop batch keeps about one core busy, so seeds sharded over two
-    devices on two cores ran 1.6x faster (README, Performance). Returns the count asked for."""
+    already sets a count, and ``fuse_small_loops``. A closed-loop batch keeps about one core busy, so
+    seeds sharded over two devices on two cores ran 1.6x faster (README, Performance). Returns the
+    count asked for."""
     n = n or os.cpu_count() or 1
+    fuse_small_loops()
     flags = os.environ.get("XLA_FLAGS", "")
     if n > 1 and "xla_force_host_platform_device_count" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()

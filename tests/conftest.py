@@ -1,6 +1,10 @@
 """Numerics for the whole suite: float64 on, rank promotion an error (catches (6,) vs (6, 1))."""
 
-import jax
+from auvjax import cli
+
+cli.fuse_small_loops()  # as the CLIs do (before the backend starts): the same bits, fewer dispatches
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
