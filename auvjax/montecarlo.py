@@ -37,8 +37,9 @@ class MCConfig:
     groups). A seed's results are bit-identical whatever the batch size (a multiple of the
     width), chunk or ``seed_start``: a vmapped while loop freezes finished lanes, so a lane does
     not depend on its neighbours. Different widths agree to rounding (~1e-12), not bit for bit.
-    1 (the default here) is the single-seed program; ``monte_carlo.py`` uses 8, which ran 1.8x
-    faster on the 2-core CPU (README, Performance). Very wide vmaps waste iterations: the
+    1 (the default here) is the single-seed program; ``monte_carlo.py`` uses 16 where it divides the batch
+    (``cli.vector_width``): 8 ran 1.8x faster than 1 on the 2-core CPU, 16 1.06-1.10x faster than 8 (README,
+    Performance). Very wide vmaps waste iterations: the
     early-exit loops run until every lane has finished.
 
     loss_threshold_m: a seed has *lost* the path at the first step with t >= 5 s (the start-up

@@ -97,7 +97,8 @@ def operators(cfg: MPCConfig, s, settings: qp.Settings) -> qp.Operators | None:
     dtype = s.dtype
     N = cfg.N
     c = {name: jnp.asarray(v, dtype) for name, v in k.items()}
-    M, MT, P, PT, d, e = c["M"], c["MT"], c["P"], c["PT"], c["d"], c["e"]  # d (N, 6) and e (N, 10): the scaling as arrays
+    M, MT, P, PT = c["M"], c["MT"], c["P"], c["PT"]
+    d, e = c["d"], c["e"]  # d (N, 6) and e (N, 10): the scaling as arrays
     g = model.G1(s[3:])[2, :][None, :]  # z row of the rotation (eq. 2), as (1, 3)
     G2 = model.G2(s[3:])  # eq. (3)
     inv_a = _inv3(jnp.eye(3, dtype=dtype)[None] + c["mu_a"][:, None, None] * (G2.T @ G2)[None])  # (N, 3, 3)

@@ -15,9 +15,10 @@ dynamic plant. In one run, side by side:
   one run takes under 5 s. qp_max_err: the largest infinity-norm difference from ProxSuite
   (``check.check_many`` on ``closedloop.qp_data_from_states``) over every QP of the first --check-seeds
   seeds of the configuration. The plant is nominal (a zero error on X_vx, see ``run_config``).
-- proxsuite_check: the ProxSuite check of every QP of one batch of --check-batch seeds on its own (the
-  QPs rebuilt in JAX as arrays, then ``check.check_many`` (one thread, see its docstring) warm-started at the JAX
-  solution); QPs/s in the table and benchmark.json.
+- proxsuite_check: the ProxSuite check of every QP of one batch of --check-batch seeds on its own, as the
+  main job runs it (``montecarlo.check_runs``: the QPs of 4 runs at a time rebuilt in JAX as arrays, then
+  ``check.check_many`` (one thread, see its docstring) warm-started at the JAX solution); QPs/s in the table
+  and benchmark.json, with the rebuild's share (``build_s``, timed apart).
 - main_check_all / main_check_none: ``experiments/monte_carlo.py --check all`` and ``--check none``, end
   to end in subprocesses at --main-seeds seeds (its defaults otherwise); the overhead ratio all / none.
 - roofline: this CPU's rate for a shared matrix times a batch, (S, 60) x (60, 60), float64 and float32,
@@ -206,7 +207,7 @@ def run_config(spec: dict) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from auvjax import check, closedloop, disturbances, montecarlo
+    from auvjax import closedloop, disturbances, montecarlo
 
     plant, dtype, seeds, bs = spec["plant"], spec["dtype"], spec["seeds"], spec["batch_size"]
     bs = min(bs, seeds)
@@ -252,19 +253,25 @@ def run_config(spec: dict) -> dict:
         cte = np.sqrt(np.sum((np.asarray(first.s)[:k, :, :3] - traj[None]) ** 2, axis=-1))
         extra["loop_vs_auvjax_cte"] = float(np.max(np.abs(cte - loop[:k])))
     if spec.get("check_batch"):
+        # the check as the main job runs it: ``montecarlo.check_runs``, the QPs of CHECK_RUNS runs at a time
+        # rebuilt in one JAX call and checked by ``check.check_many`` (the whole batch in one call, 1 GB of
+        # [C; I] at 32 seeds, spent its time on first-touch page faults: README Performance)
         k = min(spec["check_batch"], batches[0][1])
+        piece = range(min(k, montecarlo.CHECK_RUNS))
         t0 = time.perf_counter()
-        jax.block_until_ready(closedloop.qp_data_from_states(sim, first.s[:k], first.v[:k]))  # compiles its shape
-        build_compile_s = time.perf_counter() - t0
+        jax.block_until_ready(closedloop.qp_data_from_states(sim, first.s[:len(piece)], first.v[:len(piece)]))
+        build_compile_s = time.perf_counter() - t0  # compiles the piece's shape
         t0 = time.perf_counter()
-        q = jax.tree.map(np.asarray, closedloop.qp_data_from_states(sim, first.s[:k], first.v[:k]))
-        t_build = time.perf_counter() - t0
-        out = check.check_many(q, np.asarray(first.qp_x[:k]).reshape(k * sim.steps, -1),
-                               np.asarray(first.qp_relaxed[:k]).reshape(-1), penalty=sim.qp.penalty)
+        for lo in range(0, k, montecarlo.CHECK_RUNS):
+            hi = min(k, lo + montecarlo.CHECK_RUNS)
+            jax.block_until_ready(closedloop.qp_data_from_states(sim, first.s[lo:hi], first.v[lo:hi]))
+        t_build = time.perf_counter() - t0  # the rebuild alone, for the breakdown
+        t0 = time.perf_counter()
+        err = montecarlo.check_runs(sim, first, range(k))
         t_all = time.perf_counter() - t0
         extra["check"] = dict(seeds=k, qps=k * sim.steps, wall_s=t_all, build_s=t_build,
                               build_compile_s=build_compile_s, qps_per_s=k * sim.steps / t_all,
-                              max_err=float(np.max(out["err_inf"])))
+                              max_err=float(np.max(err)))
     row = dict(method=spec["method"], plant=plant, dtype=dtype, seeds=seeds, batch_size=bs,
                qp_iters=spec["qp_iters"], wall_s=wall, compile_s=compile_s, seeds_per_s=seeds / wall,
                speedup_vs_loop=float("nan"), qp_max_err=float(np.max(err)) if err.size else float("nan"),

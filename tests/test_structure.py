@@ -29,7 +29,8 @@ def _build(s, v):
         o = structure.operators(PAPER_MPC, s_, SETTINGS)
         r = jnp.asarray(np.random.default_rng(0).normal(size=60))
         y = jnp.asarray(np.random.default_rng(1).normal(size=100))
-        return q, o.d, o.e, o.kinv(r), o.cs(r), o.cst(y), o.hinv, qp.solve(q, SETTINGS, None, o)
+        return (q, o.d, o.e, o.kinv(r), o.cs(r), o.cst(y), o.hinv, qp.solve(q, SETTINGS, None, o),
+                o.rows(jnp.arange(100)[::-1]))
     return jax.vmap(one)(s, v)
 
 
@@ -40,8 +41,9 @@ def built():
 
 def test_operators_equal_dense_construction(built):
     """kinv, cs, cst against K = Hs + (sigma + rho) I + rho Cs'Cs built densely with the same
-    scaling; round-off only (K's condition number is ~1e3: 1e-11 is generous)."""
-    q, d, e, kinv_r, cs_r, cst_y, hinv, _ = built
+    scaling; round-off only (K's condition number is ~1e3: 1e-11 is generous). rows(idx) is C[idx]
+    bit for bit (the same products and sum as mpc's two Kronecker terms)."""
+    q, d, e, kinv_r, cs_r, cst_y, hinv, _, rows = built
     r = np.random.default_rng(0).normal(size=60)
     y = np.random.default_rng(1).normal(size=100)
     for i in range(N_QP):
@@ -53,6 +55,7 @@ def test_operators_equal_dense_construction(built):
         np.testing.assert_allclose(np.asarray(cs_r[i]), Cs @ r, atol=1e-12)
         np.testing.assert_allclose(np.asarray(cst_y[i]), Cs.T @ y, atol=1e-12)
         np.testing.assert_allclose(np.asarray(hinv[i]) @ H, np.eye(60), atol=1e-10)
+        np.testing.assert_array_equal(np.asarray(rows[i]), C[::-1])
         # the constant row scaling keeps the scaled rows within a factor ~2 of unit norm
         assert 0.3 < np.abs(Cs).max(axis=1).min() and np.abs(Cs).max() < 3.0
 
@@ -62,7 +65,7 @@ def test_structured_solve_matches_proxsuite(built):
     1e-6 is the product's float64 bound; a polished solution is exact to ~1e-12. Cold QPs with
     random v(k-1) and ~20 active bounds are harder than the closed loop's warm-started ones: a
     few end unpolished, and must then say so (status MAX_ITER, converged False)."""
-    q, *_, res = built
+    q, *_, res, _ = built
     for i in range(N_QP):
         data = [np.asarray(a[i]) for a in q]
         c = check.check(*data, np.asarray(res.x[i]), relaxed=bool(res.relaxed[i]), penalty=SETTINGS.penalty)
