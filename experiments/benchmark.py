@@ -267,11 +267,11 @@ def run_config(spec: dict) -> dict:
             jax.block_until_ready(closedloop.qp_data_from_states(sim, first.s[lo:hi], first.v[lo:hi]))
         t_build = time.perf_counter() - t0  # the rebuild alone, for the breakdown
         t0 = time.perf_counter()
-        err = montecarlo.check_runs(sim, first, range(k))
+        err_all = montecarlo.check_runs(sim, first, range(k))
         t_all = time.perf_counter() - t0
         extra["check"] = dict(seeds=k, qps=k * sim.steps, wall_s=t_all, build_s=t_build,
                               build_compile_s=build_compile_s, qps_per_s=k * sim.steps / t_all,
-                              max_err=float(np.max(err)))
+                              max_err=float(np.max(err_all)))
     row = dict(method=spec["method"], plant=plant, dtype=dtype, seeds=seeds, batch_size=bs,
                qp_iters=spec["qp_iters"], wall_s=wall, compile_s=compile_s, seeds_per_s=seeds / wall,
                speedup_vs_loop=float("nan"), qp_max_err=float(np.max(err)) if err.size else float("nan"),
