@@ -133,7 +133,7 @@ def build_qp(cfg: MPCConfig, trajectory, s, v_prev, k, attitude: AttitudeCost | 
     """
     dtype = s.dtype
     N = cfg.N
-    _, Bbar = prediction_matrices(cfg, s)  # dense Bbar only for C and the attitude terms (unused: XLA drops it)
+    _, Bbar = prediction_matrices(cfg, s)  # for C and the attitude terms; the structured solver reads neither
     free, f = free_response_and_gradient(cfg, trajectory, s, v_prev, k)
     rows = constraint_rows(cfg)
     sel = np.concatenate([np.asarray(rows) + 12 * i for i in range(N)])

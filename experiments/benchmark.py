@@ -257,9 +257,9 @@ def run_config(spec: dict) -> dict:
         # rebuilt in one JAX call and checked by ``check.check_many`` (the whole batch in one call, 1 GB of
         # [C; I] at 32 seeds, spent its time on first-touch page faults: README Performance)
         k = min(spec["check_batch"], batches[0][1])
-        piece = range(min(k, montecarlo.CHECK_RUNS))
+        n_piece = min(k, montecarlo.CHECK_RUNS)
         t0 = time.perf_counter()
-        jax.block_until_ready(closedloop.qp_data_from_states(sim, first.s[:len(piece)], first.v[:len(piece)]))
+        jax.block_until_ready(closedloop.qp_data_from_states(sim, first.s[:n_piece], first.v[:n_piece]))
         build_compile_s = time.perf_counter() - t0  # compiles the piece's shape
         t0 = time.perf_counter()
         for lo in range(0, k, montecarlo.CHECK_RUNS):
