@@ -42,14 +42,20 @@ def constraint_rows(cfg: MPCConfig) -> tuple[int, ...]:
     return tuple(i for i in range(12) if np.isfinite(cfg.X_min[i]) or np.isfinite(cfg.X_max[i]))
 
 
+def bbar_factors(cfg: MPCConfig, s):
+    """Bbar = kron(Lw, [G T; 0]) + kron(L1, [0; I]) (eq. 29) as its factors: Lw, L1 (N, N) and the two
+    12 x 6 blocks. ``prediction_matrices`` and ``structure.operators``' rows of C share them."""
+    Lw, L1 = (jnp.asarray(a, s.dtype) for a in _toeplitz(cfg.N))
+    Z6 = jnp.zeros((6, 6), dtype=s.dtype)
+    return Lw, L1, jnp.concatenate([model.J(s) * cfg.T, Z6]), jnp.concatenate([Z6, jnp.eye(6, dtype=s.dtype)])
+
+
 def prediction_matrices(cfg: MPCConfig, s):
     """eqs (22), (23), (28), (29): Abar (12N, 12), Bbar (12N, 6N) with G frozen at s."""
-    N, T = cfg.N, cfg.T
-    Lw, L1 = (jnp.asarray(a, s.dtype) for a in _toeplitz(N))
-    GT = model.J(s) * T
-    Z6 = jnp.zeros((6, 6), dtype=s.dtype)
-    I6 = jnp.eye(6, dtype=s.dtype)
-    Bbar = jnp.kron(Lw, jnp.concatenate([GT, Z6])) + jnp.kron(L1, jnp.concatenate([Z6, I6]))
+    N = cfg.N
+    Lw, L1, GTZ, ZI = bbar_factors(cfg, s)
+    GT, I6 = GTZ[:6], ZI[6:]
+    Bbar = jnp.kron(Lw, GTZ) + jnp.kron(L1, ZI)
     steps = jnp.arange(1, N + 1, dtype=s.dtype)[:, None, None]
     eye = jnp.broadcast_to(I6, (N, 6, 6))
     top = jnp.concatenate([eye, steps * GT[None]], axis=2)  # A^i = [[I, i G T], [0, I]]
@@ -114,9 +120,9 @@ def free_response_and_gradient(cfg: MPCConfig, trajectory, s, v_prev, k):
     picks the positions), from the block structure instead of the dense (12N, 12) Abar and (12N, 6N)
     Bbar: stage i of Abar X is [s + i G T v(k-1); v(k-1)], and the position rows of Bbar are
     Lw (x) [G1 T, 0], so f = 2 q_y (Lw' R) [G1 T, 0] with R the (N, 3) position residuals."""
-    N, T = cfg.N, cfg.T
-    Lw, _ = (jnp.asarray(a, s.dtype) for a in _toeplitz(N))
-    GT = model.J(s) * T
+    N = cfg.N
+    Lw, _, GTZ, _ = bbar_factors(cfg, s)
+    GT = GTZ[:6]
     steps = jnp.arange(1, N + 1, dtype=s.dtype)[:, None]
     free = jnp.concatenate([s[None, :] + steps * (GT @ v_prev)[None, :], jnp.broadcast_to(v_prev, (N, 6))], axis=1)
     R = free[:, :3] - reference_horizon(cfg, trajectory, k, s.dtype)  # (N, 3)

@@ -127,10 +127,7 @@ def operators(cfg: MPCConfig, s, settings: qp.Settings) -> qp.Operators | None:
         ang = jnp.sum(G2[None] * Y[:, 1:4, None], axis=1)
         return (d * (PT @ jnp.concatenate([jnp.concatenate([lin, ang], axis=1), Y[:, 4:]]))).reshape(-1)
 
-    Lw, L1 = (jnp.asarray(a, dtype) for a in mpc._toeplitz(N))
-    Z6 = jnp.zeros((6, 6), dtype=dtype)
-    GTZ = jnp.concatenate([model.J(s) * cfg.T, Z6])  # the 12 x 6 blocks of Bbar (mpc.prediction_matrices)
-    ZI = jnp.concatenate([Z6, jnp.eye(6, dtype=dtype)])
+    Lw, L1, GTZ, ZI = mpc.bbar_factors(cfg, s)
     sel = jnp.asarray(PAPER_ROWS)
     R = len(PAPER_ROWS)
 
