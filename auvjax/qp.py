@@ -61,6 +61,10 @@ class Settings(NamedTuple):
     polish_every: int = 25  # polish after every this many ADMM iterations (0: once, after all of them)
     early_exit: bool = True  # stop at the first accepted polish (a while loop: reverse-mode AD needs False)
     tol: float | None = None  # absolute tolerance; None = 1e-8 (float64) / 1e-6 (float32)
+    fallback: bool = True  # QPs the ADMM's polish left unsolved: interior point (``_ipm``) + polish
+    ipm_iters: int = 40  # interior-point iterations (static budget; early_exit: until mu reaches its floor)
+    ipm_rows: int = 24  # general rows the polish after the interior point can hold active
+    cold_ipm: bool = True  # a QP without warm start or operators: the interior point directly, no ADMM
 
 
 class Warm(NamedTuple):
@@ -104,6 +108,7 @@ class Result(NamedTuple):
     relaxed: jax.Array  # bool: some rows could not be met and were paid for by the penalty
     infeasible: jax.Array  # bool: empty box, or (penalty = inf) ADMM infeasibility certificate
     status: jax.Array  # int: SOLVED, MAX_ITER, RELAXED or INFEASIBLE
+    fallback: jax.Array  # bool: solved by the interior point (cold IPM path, or the ADMM's fallback)
 
 
 def _tol(settings: Settings, dtype):
@@ -116,14 +121,25 @@ def _row_violation(Cx, l, u):
     return jnp.maximum(jnp.maximum(l - Cx, Cx - u), 0.0)
 
 
-def _inv(A):
-    """A^-1 by Gauss-Jordan exchange steps on every pivot in order, no pivoting: for A symmetric
-    positive definite or quasi-definite ([PD C'; C -PD], the polish's KKT matrix) every pivot is
-    that of an LDL' and nonzero. k steps of a rank-1 update in one ``fori_loop``: far fewer
-    sequential steps than a factorisation plus substitutions, and no LAPACK, whose vmapped
-    factorisations and triangular solves split their batch over XLA's CPU thread pool from a pool
-    thread and deadlock when several host devices run at once (NOTES.md)."""
+def _inv(A, leaf: int = 8):
+    """A^-1 for A symmetric positive definite or quasi-definite ([PD C'; C -PD], the polish's KKT
+    matrix), by block elimination without pivoting: with A = [A11 A12; A21 A22] and S = A22 - A21
+    A11^-1 A12 (SPD, or quasi-definite, like A), A^-1 is assembled from A11^-1 and S^-1, each found
+    the same way down to ``leaf`` x ``leaf`` blocks, which Gauss-Jordan exchange steps invert (every
+    pivot is that of an LDL' and nonzero). Batched GEMMs instead of one rank-1 step per pivot (about
+    3x faster for 60 x 60, docs/solver.md), and no LAPACK, whose vmapped factorisations and triangular
+    solves split their batch over XLA's CPU thread pool from a pool thread and deadlock when several
+    host devices run at once (docs/solver.md)."""
     k = A.shape[-1]
+    if k > leaf:
+        h = k // 2
+        A11, A12, A21, A22 = A[:h, :h], A[:h, h:], A[h:, :h], A[h:, h:]
+        B = _inv(A11, leaf)
+        X, Y = B @ A12, A21 @ B
+        Si = _inv(A22 - A21 @ X, leaf)
+        XS = X @ Si
+        return jnp.concatenate([jnp.concatenate([B + XS @ Y, -XS], axis=1),
+                                jnp.concatenate([-Si @ Y, Si], axis=1)], axis=0)
     i = jnp.arange(k)
 
     def exchange(j, A):
@@ -170,6 +186,7 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
     rho, sigma, alpha = settings.rho, settings.sigma, settings.alpha
     iters = settings.iters if warm is not None else settings.iters_cold
 
+    ops_given = ops is not None
     if ops is None:
         ops = dense_operators(qp, settings)
     d, e = ops.d, ops.e
@@ -266,33 +283,7 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
                 c = one_round(c)
         return c[2:5], c[5]
 
-    # ADMM in chunks of polish_every iterations with a polish after each; the first accepted
-    # polish is kept. early_exit stops there (a while loop: forward-mode differentiable only);
-    # otherwise every chunk runs (a fixed schedule, reverse-mode differentiable).
-    chunk = settings.polish_every if (settings.polish and settings.polish_every) else iters
-    n_chunks = -(-iters // chunk)
-
-    def run_chunk(c):
-        state, best, ok, it = c
-        state = admm(state, chunk)
-        if settings.polish:
-            sol, ok_r = polish(state)
-            take = ok_r & ~ok
-            best = jax.tree.map(lambda a, b: jnp.where(take, a, b), sol, best)
-            ok = ok | ok_r
-        return state, best, ok, it + chunk
-
-    c0 = (init, (jnp.zeros(n, dtype), jnp.zeros(n, dtype), jnp.zeros(m, dtype)), jnp.array(False),
-          jnp.array(0, jnp.int32))
-    if settings.early_exit and n_chunks > 1:
-        c = jax.lax.while_loop(lambda c: ~c[2] & (c[3] < n_chunks * chunk), run_chunk, c0)
-    else:
-        c = jax.lax.fori_loop(0, n_chunks, lambda _, c: run_chunk(c), c0)
-    state, (x_p, yb_p, yc_p), ok_p, iters_run = c
-    dyb, dyc = state[5], state[6]
-    x_a, yb_a, yc_a, sat, _, scale_p = iterate(state)
-
-    def residuals(x, y_b, y_c):
+    def residuals(x, y_b, y_c, sat):
         Cx = _cx(ops, x)
         viol_rows = _row_violation(Cx, l, u)
         box = jnp.max(jnp.maximum(jnp.maximum(lb - x, x - ub), 0.0))
@@ -300,14 +291,127 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
         dual = jnp.max(jnp.abs(H @ x + f + y_b + _ctx(ops, y_c)))
         return prim, dual, jnp.max(viol_rows, initial=0.0)
 
-    prim_a, dual_a, _ = residuals(x_a, yb_a, yc_a)
-    ok_a = (prim_a <= tol * scale_p) & (dual_a <= tol * scale_d)
+    def fallback(inp):
+        """The interior point from scratch, then the dense polish on the active set it identifies.
+        ``inp``: the traced data it reads, passed in so that a while loop's barrier can tie them to
+        its carry (XLA would otherwise hoist the loop-invariant body and run it always)."""
+        f_, l_, u_, lb_, ub_, idx = inp
+        Cd = C if ops.rows is None else ops.rows(idx)  # the dense C only here (structured callers)
+        q = QP(H, f_, Cd, l_, u_, lb_, ub_)
+        Hs, Cs = d[:, None] * H * d[None, :], e[:, None] * Cd * d[None, :]
+        fs_, ls_, us_, lbs_, ubs_ = d * f_, e * l_, e * u_, lb_ / d, ub_ / d
+        mu_o = mu if soft else _HARD_PENALTY[jnp.dtype(dtype) == jnp.float64] * (1.0 + jnp.max(jnp.abs(f_)))
+        xs, z, _, t, w = _ipm(Hs, fs_, Cs, ls_, us_, lbs_, ubs_, mu_o / e, settings.ipm_iters, settings.early_exit)
+        yb, yc = z[:n] - z[n:2 * n], z[2 * n:2 * n + m] - z[2 * n + m:]
+        mus_ = mu_o / e
+        u_f = jnp.where(jnp.isfinite(u_), u_, 0.0)
+        sc_d = 1.0 + jnp.max(jnp.abs(f_))
 
-    x = jnp.where(ok_p, x_p, x_a)
-    y_b = jnp.where(ok_p, yb_p, yb_a)
-    y_c = jnp.where(ok_p, yc_p, yc_a)
-    prim, dual, viol = residuals(x, y_b, y_c)
-    converged = ok_p | ok_a
+        def saturated(zc, yc):
+            """Rows paid for: the primal-dual active-set rule for the l1 penalty's prox (ADMM's
+            ``prox_rows`` with unit step): v = Cx + y beyond its bound by at least the penalty."""
+            if not soft:  # hard rows: nothing is paid for; a row the penalty point misses is a violation
+                return jnp.zeros(m, bool), jnp.zeros(m, dtype)
+            v = zc + yc
+            hi = jnp.isfinite(us_) & (v - jnp.where(jnp.isfinite(us_), us_, 0.0) >= mus_)
+            lo = jnp.isfinite(ls_) & (jnp.where(jnp.isfinite(ls_), ls_, 0.0) - v >= mus_) & ~hi
+            return hi | lo, jnp.where(hi, 1.0, jnp.where(lo, -1.0, 0.0))
+
+        def one_round(c):
+            r, (zb, zc, yb, yc), x_p, yb_p, yc_p, sat_p, ok_p = c
+            sat, sat_sign = saturated(zc, yc)
+            sc_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(d * zb)), jnp.max(jnp.abs(u_f), initial=0.0))
+            x_r, yb_r, yc_r, ok_r = _polish(q, ops, zb, zc, yb, yc, lbs_, ubs_, ls_, us_, sat, sat_sign,
+                                            mu if soft else 0.0, settings.ipm_rows, tol, sc_p, sc_d)
+            take = ok_r & ~ok_p
+            x_p = jnp.where(take, jnp.clip(x_r, lb_, ub_), x_p)
+            yb_p, yc_p = jnp.where(take, yb_r, yb_p), jnp.where(take, yc_r, yc_p)
+            sat_p = jnp.where(take, sat, sat_p)
+            xs_r = x_r / d
+            return r + 1, (xs_r, Cs @ xs_r, yb_r * d, yc_r / e), x_p, yb_p, yc_p, sat_p, ok_p | ok_r
+
+        sat0, _ = saturated(Cs @ xs, yc)
+        c = (jnp.array(0, jnp.int32), (xs, Cs @ xs, yb, yc), jnp.clip(d * xs, lb_, ub_), yb / d, yc * e, sat0,
+             jnp.array(False))
+        if settings.early_exit:
+            c = jax.lax.while_loop(lambda c: ~c[-1] & (c[0] < settings.polish_rounds), one_round, c)
+        else:
+            for _ in range(settings.polish_rounds):
+                c = one_round(c)
+        _, _, x_f, yb_f, yc_f, sat_i, ok_r = c
+        ok_f = ok_r  # residual tests on the interior point alone passed points 1e-3 off (docs/solver.md)
+        if soft:
+            cert_f = jnp.array(False)
+        else:  # Farkas: y = z / |z| >= 0 with G'y ~ 0 and h'y < 0 proves G x <= h empty
+            h = jnp.concatenate([ubs_, -lbs_, jnp.where(jnp.isfinite(us_), us_, 0.0),
+                                 jnp.where(jnp.isfinite(ls_), -ls_, 0.0)])
+            y = z / jnp.maximum(jnp.max(z), jnp.finfo(dtype).tiny)
+            Gty = y[:n] - y[n:2 * n] + Cs.T @ (y[2 * n:2 * n + m] - y[2 * n + m:])
+            cert_f = ~ok_f & (jnp.max(jnp.abs(Gty)) <= 1e-6) & (h @ y < -1e-6)
+        return x_f, yb_f, yc_f, sat_i, ok_r, ok_f, cert_f
+
+    fallback_in = (f, l, u, lb, ub, jnp.arange(m))
+
+    x_a = jnp.zeros(n, dtype)
+    if warm is None and not ops_given and settings.cold_ipm:
+        x, y_b, y_c, sat, ok_p, converged, cert_i = fallback(fallback_in)
+        iters_run = jnp.array(0, jnp.int32)
+        used = jnp.array(True)
+        dyb = dyc = None
+    else:
+        # ADMM in chunks of polish_every iterations with a polish after each; the first accepted
+        # polish is kept. early_exit stops there (a while loop: forward-mode differentiable only);
+        # otherwise every chunk runs (a fixed schedule, reverse-mode differentiable).
+        chunk = settings.polish_every if (settings.polish and settings.polish_every) else iters
+        n_chunks = -(-iters // chunk)
+
+        def run_chunk(c):
+            state, best, ok, it = c
+            state = admm(state, chunk)
+            if settings.polish:
+                sol, ok_r = polish(state)
+                take = ok_r & ~ok
+                best = jax.tree.map(lambda a, b: jnp.where(take, a, b), sol, best)
+                ok = ok | ok_r
+            return state, best, ok, it + chunk
+
+        c0 = (init, (jnp.zeros(n, dtype), jnp.zeros(n, dtype), jnp.zeros(m, dtype)), jnp.array(False),
+              jnp.array(0, jnp.int32))
+        if settings.early_exit and n_chunks > 1:
+            c = jax.lax.while_loop(lambda c: ~c[2] & (c[3] < n_chunks * chunk), run_chunk, c0)
+        else:
+            c = jax.lax.fori_loop(0, n_chunks, lambda _, c: run_chunk(c), c0)
+        state, (x_p, yb_p, yc_p), ok_p, iters_run = c
+        dyb, dyc = state[5], state[6]
+        x_a, yb_a, yc_a, sat, _, scale_p = iterate(state)
+        prim_a, dual_a, _ = residuals(x_a, yb_a, yc_a, sat)
+        ok_a = (prim_a <= tol * scale_p) & (dual_a <= tol * scale_d)
+        x = jnp.where(ok_p, x_p, x_a)
+        y_b = jnp.where(ok_p, yb_p, yb_a)
+        y_c = jnp.where(ok_p, yc_p, yc_a)
+        converged = ok_p | ok_a
+        used = jnp.array(False)
+        if settings.fallback:
+            # every QP the polish did not solve (an unpolished ADMM point may pass the residual test
+            # and still be off by more than its residuals suggest); under vmap the while loop runs
+            # its body once when any lane needs it, and not at all otherwise
+            need = ~ok_p
+            cur = (x, y_b, y_c, sat, ok_p, converged, jnp.array(False))
+            if settings.early_exit:
+                def body(c):
+                    inp, _ = jax.lax.optimization_barrier((fallback_in, c))
+                    return (*fallback(inp), jnp.array(True))
+
+                out = jax.lax.while_loop(lambda c: need & ~c[-1], body, (*cur, jnp.array(False)))
+                used, out = out[-1], out[:-1]
+            else:
+                out = jax.tree.map(lambda a, b: jnp.where(need, a, b), fallback(fallback_in), cur)
+                used = need
+            x, y_b, y_c, sat, ok_p, converged, cert_i = out
+        else:
+            cert_i = jnp.array(False)
+    scale_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(x)), jnp.max(jnp.abs(u_fin), initial=0.0))
+    prim, dual, viol = residuals(x, y_b, y_c, sat)
 
     box_empty = jnp.any(lb > ub)
     if soft:
@@ -317,21 +421,41 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
         cert = jnp.array(False)
     else:
         relaxed = jnp.array(False)
+        cert = cert_i
+    if not soft and dyb is not None:
         # OSQP primal infeasibility certificate on the last multiplier step (scaled).
         dy_n = jnp.maximum(jnp.max(jnp.abs(dyc), initial=0.0), jnp.max(jnp.abs(dyb)))
         At_dy = dyb + ops.cst(dyc)
         sup = (jnp.sum(jnp.where(dyc > 0, jnp.where(jnp.isfinite(us), us * dyc, jnp.inf), 0.0))
                + jnp.sum(jnp.where(dyc < 0, jnp.where(jnp.isfinite(ls), ls * dyc, jnp.inf), 0.0))
                + jnp.sum(jnp.maximum(dyb, 0) * ubs + jnp.minimum(dyb, 0) * lbs))
-        cert = (dy_n > 0) & (jnp.max(jnp.abs(At_dy)) <= 1e-6 * dy_n) & (sup < -1e-6 * dy_n) & ~converged
+        cert |= (dy_n > 0) & (jnp.max(jnp.abs(At_dy)) <= 1e-6 * dy_n) & (sup < -1e-6 * dy_n) & ~converged
     infeasible = box_empty | cert
     status = jnp.where(infeasible, INFEASIBLE,
                        jnp.where(relaxed, RELAXED, jnp.where(converged, SOLVED, MAX_ITER)))
     return Result(
         x=x, y_box=y_b, y_c=y_c, iters=iters_run, prim_res=prim, dual_res=dual,
         violation=viol, converged=converged, polished=ok_p, relaxed=relaxed,
-        infeasible=infeasible, status=status,
+        infeasible=infeasible, status=status, fallback=used,
     )
+
+
+# hard rows (penalty = inf) in the interior point: an l1 penalty of this times 1 + |f|_inf, so that a
+# feasible QP's multipliers stay below it and an infeasible one's rows saturate (float64, float32)
+_IPM_DELTA = 1e-10
+_IPM_FLOOR = {True: 1e-14, False: 1e-8}
+_HARD_PENALTY = {True: 1e8, False: 1e4}
+
+
+def _complementarity(qp: QP, x, y_b, y_c, sat):
+    """max |y_i| dist_i(x) over the bounds each multiplier pushes against (rows in ``sat`` paid for:
+    skipped); with primal and dual feasibility, a small value makes (x, y) a KKT point."""
+    H, f, C, l, u, lb, ub = qp
+    Cx = C @ x
+    box = jnp.maximum(y_b, 0.0) * (ub - x) + jnp.maximum(-y_b, 0.0) * (x - lb)
+    up = jnp.where(jnp.isfinite(u), jnp.maximum(y_c, 0.0) * jnp.abs(u - Cx), jnp.where(y_c > 0, jnp.inf, 0.0))
+    lo = jnp.where(jnp.isfinite(l), jnp.maximum(-y_c, 0.0) * jnp.abs(Cx - l), jnp.where(y_c < 0, jnp.inf, 0.0))
+    return jnp.maximum(jnp.max(box), jnp.max(jnp.where(sat, 0.0, up + lo), initial=0.0))
 
 
 def _cx(ops: Operators, x):
@@ -508,3 +632,99 @@ def _polish(qp, ops, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol
     ok = (_accept(qp, ops, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d)
           & (n_active <= k) & jnp.all(jnp.isfinite(sol)))
     return x_p, y_b, y_c, ok  # unclipped: the next round reads its box violations
+
+
+def _ipm(Hs, fs, Cs, ls, us, lbs, ubs, mus, iters, early_exit=False):
+    """Mehrotra predictor-corrector interior point (Mehrotra 1992; the QP form of Vandenberghe's CVXOPT
+    notes) on the scaled problem, ``iters`` iterations, no branches: the fallback for the QPs the ADMM
+    and its polish leave unconverged, whatever the size of the active set.
+
+    Inequalities G x <= h stacked as [x <= ub; -x <= -lb; Cx <= u; -Cx <= -l] (infinite sides masked
+    out), slacks s, multipliers z. A soft row (``mus`` not None: the exact l1 penalty) gets an elastic
+    variable t >= 0 with cost mus t, G x - t + s = h; its multiplier is then bounded, 0 <= z <= mus,
+    with w = mus - z >= 0 the multiplier of t >= 0 (kept exact: dw = -dz). Eliminating ds, dt leaves one
+    (n, n) SPD system per direction, Hs + G' W G with W = 1 / (s/z + t/w) (t = 0 for hard rows): the
+    diagonal box weights plus Cs' diag(w) Cs, inverted by ``_inv`` once per iteration and used for the
+    affine and the corrector directions. Returns x, z (stacked as G), s, t, w."""
+    n, m = fs.shape[0], Cs.shape[0]
+    dtype = fs.dtype
+    fin_u, fin_l = jnp.isfinite(us), jnp.isfinite(ls)
+    h = jnp.concatenate([ubs, -lbs, jnp.where(fin_u, us, 0.0), jnp.where(fin_l, -ls, 0.0)])
+    act = jnp.concatenate([jnp.ones(2 * n, bool), fin_u, fin_l])
+    if mus is None:
+        soft = jnp.zeros(2 * n + 2 * m, bool)
+        cap = jnp.ones(2 * n + 2 * m, dtype)
+    else:
+        soft = jnp.concatenate([jnp.zeros(2 * n, bool), fin_u, fin_l])
+        cap = jnp.concatenate([jnp.ones(2 * n, dtype), mus, mus])
+    af, sf = act.astype(dtype), soft.astype(dtype)
+    n_comp = jnp.sum(af) + jnp.sum(sf)
+
+    def G(x):
+        cx = Cs @ x
+        return jnp.concatenate([x, -x, cx, -cx])
+
+    def Gt(v):
+        return v[:n] - v[n:2 * n] + Cs.T @ (v[2 * n:2 * n + m] - v[2 * n + m:])
+
+    # start: x in the box; a soft row's t covers its violation there plus 1, so that s = h - G x + t >= 1
+    # and the start is primal feasible on those rows; its multiplier midway in [0, mus]
+    x = jnp.clip(jnp.zeros(n, dtype), lbs, ubs)
+    gap = h - G(x)
+    t = sf * (jnp.maximum(-gap, 0.0) + 1.0)
+    s = jnp.where(act, jnp.maximum(gap + t, 1.0), 1.0)
+    z = jnp.where(soft, 0.5 * cap, af)
+    w = jnp.where(soft, cap - z, 1.0)
+
+    def max_step(v, dv, mask):
+        ratio = jnp.where(mask & (dv < 0), -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
+        return jnp.minimum(1.0, jnp.min(ratio))
+
+    def body(_, c):
+        x, s, z, t, w = c
+        zz = jnp.where(act, z, 1.0)
+        rd = Hs @ x + fs + Gt(z)
+        rp = af * (G(x) + s - sf * t - h)
+        mu = (jnp.sum(af * s * z) + jnp.sum(sf * t * w)) / n_comp
+        W = af / (s / zz + sf * t / w + _IPM_DELTA)
+        K = Hs + jnp.diag(W[:n] + W[n:2 * n]) + Cs.T @ ((W[2 * n:2 * n + m] + W[2 * n + m:])[:, None] * Cs)
+        dk = 1.0 / jnp.sqrt(jnp.diag(K))  # unit diagonal first: the weights of active rows grow to ~1/mu
+        Kinv = dk[:, None] * _inv(dk[:, None] * K * dk[None, :]) * dk[None, :]
+
+        def direction(c1, c2):
+            r = rp + af * c1 / zz - sf * c2 / w
+            rhs = -rd - Gt(W * r)
+            dx = Kinv @ rhs
+            dx = dx + Kinv @ (rhs - K @ dx)  # one refinement step: K is ill-conditioned late in the run
+            dz = W * (G(dx) + r)
+            ds = af * (c1 - s * dz) / zz
+            dt = sf * (c2 + t * dz) / w
+            return dx, ds, dz, dt, -sf * dz
+
+        def step_to_boundary(d):
+            _, ds, dz, dt, dw = d
+            return jnp.minimum(jnp.minimum(max_step(s, ds, act), max_step(z, dz, act)),
+                               jnp.minimum(max_step(t, dt, soft), max_step(w, dw, soft)))
+
+        aff = direction(-af * s * z, -sf * t * w)
+        a = step_to_boundary(aff)
+        _, ds, dz, dt, dw = aff
+        mu_aff = (jnp.sum(af * (s + a * ds) * (z + a * dz)) + jnp.sum(sf * (t + a * dt) * (w + a * dw))) / n_comp
+        sigma = jnp.clip(mu_aff / jnp.maximum(mu, jnp.finfo(dtype).tiny), 0.0, 1.0) ** 3
+        d = direction(af * (sigma * mu - s * z - ds * dz), sf * (sigma * mu - t * w - dt * dw))
+        a = 0.99 * step_to_boundary(d)
+        dx, ds, dz, dt, dw = d
+        new = (x + a * dx, s + a * ds, z + a * dz, t + a * dt, w + a * dw)
+        # converged to rounding (mu below the floor), or a step that broke down: keep the point
+        go = (mu > floor) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in new]))
+        return jax.tree.map(lambda a_, b_: jnp.where(go, a_, b_), new, c), ~go
+
+    floor = _IPM_FLOOR[jnp.dtype(dtype) == jnp.float64]
+    c = (x, s, z, t, w)
+    if early_exit:  # under vmap: until every lane has stopped
+        c = jax.lax.while_loop(lambda c: ~c[2] & (c[0] < iters), lambda c: (c[0] + 1, *body(0, c[1])),
+                               (jnp.array(0, jnp.int32), c, jnp.array(False)))[1]
+    else:
+        c = jax.lax.fori_loop(0, iters, lambda i, c: body(i, c)[0], c)
+    x, s, z, t, w = c
+    return x, z, s, t, w

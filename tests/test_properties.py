@@ -99,18 +99,13 @@ def test_qp_matches_proxsuite(seed, kinds, last, fixed, zero):
 @settings(PROPS, max_examples=25)
 @given(seed=seeds, n_equal=st.integers(2, 4), others=st.lists(st.sampled_from(ROW_KINDS[:5]), min_size=M, max_size=M),
        fixed=fixed_vars)
-def test_qp_with_several_equality_rows_is_right_or_flagged(seed, n_equal, others, fixed):
-    """Two or more equality rows: the fixed-rho ADMM (rho = 0.1) converges slowly on them and
-    about 3 % of such QPs end unconverged (11 of 360 draws; OSQP raises rho on equality
-    rows for this reason). Such a result must be flagged (not converged, status not SOLVED);
-    one reported SOLVED must be right."""
+def test_qp_with_several_equality_rows_is_solved(seed, n_equal, others, fixed):
+    """Two to four equality rows (l = u): the interior point converges on them (the fixed-rho ADMM
+    alone left about 3 % unconverged), so every such QP is SOLVED and equal to ProxSuite's solution."""
     d = make_qp(seed, ["equal"] * n_equal + others[n_equal:], fixed, ())
     r = solve(d)
-    x_ref = proxsuite(d)
-    if int(r.status) == qp.SOLVED:
-        assert np.abs(r.x - x_ref).max() <= TOL
-    else:
-        assert not bool(r.converged) and np.all(np.isfinite(r.x))
+    assert int(r.status) == qp.SOLVED and bool(r.converged)
+    assert np.abs(r.x - proxsuite(d)).max() <= TOL
 
 
 def make_infeasible(seed, kind, row_kinds):
@@ -141,14 +136,13 @@ def make_infeasible(seed, kind, row_kinds):
 @given(seed=seeds, kind=st.sampled_from(("beyond", "contradictory", "empty box")),
        kinds=st.lists(st.sampled_from(ROW_KINDS[:5]), min_size=M, max_size=M))
 def test_infeasible_qps_are_flagged_never_nan(seed, kind, kinds):
-    """Hard rows: never reported solved; INFEASIBLE or MAX_ITER (see the xfail test below), x
-    finite. Soft rows (the product's default): RELAXED with a finite x inside the box and a
+    """Hard rows: never reported solved; INFEASIBLE (the interior point's certificate), x finite. Soft rows (the product's default): RELAXED with a finite x inside the box and a
     positive violation (rows paid for by the penalty), never NaN. An empty box is INFEASIBLE in
     both modes (the box is always hard)."""
     d = make_infeasible(seed, kind, kinds)
     hard, soft = solve(d, HARD), solve(d, SOFT)
     assert np.all(np.isfinite(hard.x)) and np.all(np.isfinite(soft.x))
-    assert not bool(hard.converged) and int(hard.status) in (qp.INFEASIBLE, qp.MAX_ITER)
+    assert not bool(hard.converged) and int(hard.status) == qp.INFEASIBLE
     if kind == "empty box":
         assert int(hard.status) == qp.INFEASIBLE and int(soft.status) == qp.INFEASIBLE
     else:
@@ -156,11 +150,9 @@ def test_infeasible_qps_are_flagged_never_nan(seed, kind, kinds):
         assert np.all(soft.x >= d[5] - 1e-12) and np.all(soft.x <= d[6] + 1e-12)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="qp.py's ADMM certificate fires on only 33-57 % of clearly infeasible row sets after the "
-                   "400 cold iterations (the rest end MAX_ITER, still flagged); README, 'Reliability: bad input "
-                   "and resume'")
 def test_hard_infeasible_rows_are_reported_infeasible():
+    """Cold hard-row QPs go to the interior point, whose penalty point misses the rows and whose
+    multipliers, normalised, are a Farkas certificate (G'y ~ 0, h'y < 0)."""
     statuses = [int(solve(make_infeasible(100 + i, kind, ["two-sided"] * M), HARD).status)
                 for i in range(6) for kind in ("beyond", "contradictory")]
     assert statuses == [qp.INFEASIBLE] * len(statuses)

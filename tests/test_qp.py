@@ -234,9 +234,10 @@ _solve_tiered = jax.jit(_tiered, static_argnums=1)
 
 @pytest.mark.parametrize("early_exit", [True, False])
 def test_polish_tiers_escalate_to_the_first_that_holds_the_active_set(early_exit):
+    """The ADMM polish tiers alone (no interior-point fallback, which would solve what they cannot)."""
     # 20 active bounds: more than the small tier holds, fewer than the middle one; 30: more than that
     rng = np.random.default_rng(7)
-    base = dict(iters_cold=400, polish_every=400, early_exit=early_exit, polish_first=(4, 1))
+    base = dict(iters_cold=400, polish_every=400, early_exit=early_exit, polish_first=(4, 1), fallback=False)
     for k, mid_holds in ((20, True), (30, False)):
         data, x_star = _box_active_qp(rng, 40, k)
         q = qp.QP(*(jnp.asarray(a) for a in data))

@@ -1,0 +1,38 @@
+"""Write the QP stress corpus: MPC states whose QPs (49) the solver must get right.
+
+The states and their classes are described in ``auvjax.corpus``; the QPs are rebuilt from them
+where they are used (tests/test_corpus.py, experiments/qp_anchors.py).
+
+    python experiments/stress_corpus.py            # writes tests/data/stress_corpus.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from auvjax import cli  # noqa: E402
+
+OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "data", "stress_corpus.npz")
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--out", default=OUT, help="the .npz to write (default: tests/data/stress_corpus.npz)")
+    args = ap.parse_args(argv)
+    cli.fuse_small_loops()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from auvjax import corpus, io
+
+    data = corpus.generate()
+    io.write_npz(args.out, **data)
+    counts = ", ".join(f"{c} {int((data['cls'] == i).sum())}" for i, c in enumerate(corpus.CLASSES))
+    print(f"wrote {args.out}: {data['cls'].size} states ({counts})")
+
+
+if __name__ == "__main__":
+    main()
