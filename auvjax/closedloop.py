@@ -188,10 +188,13 @@ def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
     warm = mpc.shift(c, carry.warm)
     cold = cfg.qp._replace(iters=cfg.qp.iters_cold)
     # line 7: QP (49); the start-up QPs (no useful warm start, the input saturated) get the
-    # larger static budget (k is the scan index, never batched: a real branch under vmap).
+    # larger ADMM budget (k is the scan index, never batched).
     ops = structure.operators(c, s, cfg.qp) if cfg.qp_structure and cfg.controller != "attitude" else None
-    sol = jax.lax.cond(k < cfg.cold_steps, lambda: qp.solve(qpk, cold, warm, ops),
-                       lambda: qp.solve(qpk, cfg.qp, warm, ops))
+    if cfg.qp.early_exit:  # one compiled solver, the budget traced
+        sol = qp.solve(qpk, cfg.qp, warm, ops, budget=jnp.where(k < cfg.cold_steps, cold.iters, cfg.qp.iters))
+    else:
+        sol = jax.lax.cond(k < cfg.cold_steps, lambda: qp.solve(qpk, cold, warm, ops),
+                           lambda: qp.solve(qpk, cfg.qp, warm, ops))
     u = sol.x[:6]  # line 8, eq. (50)
     v_cmd = v_prev + u  # eq. (18)
     tau, tau_fn = _tau_fn(cfg, nominal_p, s, v, v_prev, u)  # line 9, eq. (52) (or the inner loop)

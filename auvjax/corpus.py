@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import closedloop, disturbances, montecarlo, mpc, params, qp, trajectories
+from auvjax import check, closedloop, disturbances, montecarlo, mpc, params, qp, trajectories
 
 CLASSES = ("nominal", "attitude", "velocity", "surface", "infeasible", "sinusoid", "edge")
 TRAJECTORIES = ("raster", "sinusoid")
@@ -110,11 +110,12 @@ def generate(seed: int = SEED) -> dict:
 
 
 def load(path: str) -> dict:
+    """A corpus file: the states (``generate``) and, where stored, the ProxSuite references."""
     with np.load(path) as z:
-        return {k: z[k] for k in ("cls", "traj", "k", "s", "v_prev")}
+        return {k: z[k] for k in z.files}
 
 
-def _build(traj: str, dtype):
+def _build(traj: str):
     tr = trajectories.get(traj)
     return jax.jit(jax.vmap(lambda s, v, k: mpc.build_qp(params.PAPER_MPC, tr, s, v, k)))
 
@@ -124,8 +125,35 @@ def qps(corpus: dict, dtype=jnp.float64) -> qp.QP:
     parts = []
     for i, name in enumerate(TRAJECTORIES):
         sel = corpus["traj"] == i
-        parts.append((np.flatnonzero(sel), _build(name, dtype)(jnp.asarray(corpus["s"][sel], dtype),
+        parts.append((np.flatnonzero(sel), _build(name)(jnp.asarray(corpus["s"][sel], dtype),
                                                                jnp.asarray(corpus["v_prev"][sel], dtype),
                                                                jnp.asarray(corpus["k"][sel]))))
     order = np.argsort(np.concatenate([p[0] for p in parts]))
     return qp.QP(*(jnp.concatenate([getattr(p[1], f) for p in parts])[order] for f in qp.QP._fields))
+
+
+REF_EPS = 1e-10  # ProxSuite's eps_abs for the references
+
+
+def references(q: qp.QP, penalty: float) -> tuple[np.ndarray, np.ndarray]:
+    """ProxSuite references (``check.reference``, float64) of the corpus's QPs: the exact-penalty
+    problem first (always feasible); where its solution meets every row within 1e-7, the hard QP
+    warm-started from it (the same optimum, to eps_abs 1e-10), otherwise the penalty problem's
+    solution, flagged relaxed. Returns x_ref (B, n) and relaxed (B,)."""
+    A = [np.asarray(a, dtype=np.float64) for a in q]
+    b, n = A[1].shape
+    x_ref, relaxed = np.zeros((b, n)), np.zeros(b, bool)
+    for i in range(b):
+        d = [a[i] for a in A]
+        x, status, _ = check.reference(*d, penalty=penalty, eps=REF_EPS, max_iter=20000)
+        if status != "PROXQP_SOLVED":
+            raise RuntimeError(f"ProxSuite did not solve corpus QP {i}'s penalty problem: {status}")
+        if check.violations(*(a[None] for a in (d[2], d[3], d[4], d[5], d[6], x)))[0] <= 1e-7:
+            x_hard, status, _ = check.reference(*d, x0=x, eps=REF_EPS)
+            if status != "PROXQP_SOLVED":
+                raise RuntimeError(f"ProxSuite did not solve corpus QP {i}: {status}")
+            x = x_hard
+        else:
+            relaxed[i] = True
+        x_ref[i] = x
+    return x_ref, relaxed

@@ -121,7 +121,7 @@ def _row_violation(Cx, l, u):
     return jnp.maximum(jnp.maximum(l - Cx, Cx - u), 0.0)
 
 
-def _inv(A, leaf: int = 8):
+def _inv(A, leaf: int = 32):
     """A^-1 for A symmetric positive definite or quasi-definite ([PD C'; C -PD], the polish's KKT
     matrix), by block elimination without pivoting: with A = [A11 A12; A21 A22] and S = A22 - A21
     A11^-1 A12 (SPD, or quasi-definite, like A), A^-1 is assembled from A11^-1 and S^-1, each found
@@ -172,11 +172,22 @@ def dense_operators(qp: QP, settings: Settings = Settings()) -> Operators:
 
 
 def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
-          ops: Operators | None = None) -> Result:
+          ops: Operators | None = None, budget=None) -> Result:
     """Solve one QP. Batch with ``jax.vmap``; jit at the caller's boundary.
 
-    ``ops``: the scaled problem's linear maps when the caller knows a structure (they must
-    describe exactly ``qp``); None builds them densely."""
+    Args:
+        qp: the problem data.
+        settings: static solver settings.
+        warm: a warm start (ADMM from it), or None (cold: ``iters_cold``, and without ``ops`` the
+            interior point directly when ``settings.cold_ipm``).
+        ops: the scaled problem's linear maps when the caller knows a structure (they must describe
+            exactly ``qp``); None builds them densely.
+        budget: a traced ADMM iteration budget replacing the static one (``early_exit`` only: it bounds
+            the while loop), so that one compiled solver serves QPs with different budgets.
+
+    Returns:
+        ``Result``: solution, multipliers, residuals and status (never raises).
+    """
     H, f, C, l, u, lb, ub = qp
     n, m = f.shape[0], C.shape[0]
     dtype = f.dtype
@@ -364,6 +375,11 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
         # otherwise every chunk runs (a fixed schedule, reverse-mode differentiable).
         chunk = settings.polish_every if (settings.polish and settings.polish_every) else iters
         n_chunks = -(-iters // chunk)
+        if budget is not None:
+            if not settings.early_exit:
+                raise ValueError("a traced budget needs early_exit=True (the fixed schedule is static)")
+            chunk = settings.polish_every if (settings.polish and settings.polish_every) else settings.iters
+            n_chunks = 2  # anything > 1: the while loop below, bounded by the budget
 
         def run_chunk(c):
             state, best, ok, it = c
@@ -378,7 +394,8 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
         c0 = (init, (jnp.zeros(n, dtype), jnp.zeros(n, dtype), jnp.zeros(m, dtype)), jnp.array(False),
               jnp.array(0, jnp.int32))
         if settings.early_exit and n_chunks > 1:
-            c = jax.lax.while_loop(lambda c: ~c[2] & (c[3] < n_chunks * chunk), run_chunk, c0)
+            limit = n_chunks * chunk if budget is None else -(-budget // chunk) * chunk
+            c = jax.lax.while_loop(lambda c: ~c[2] & (c[3] < limit), run_chunk, c0)
         else:
             c = jax.lax.fori_loop(0, n_chunks, lambda _, c: run_chunk(c), c0)
         state, (x_p, yb_p, yc_p), ok_p, iters_run = c

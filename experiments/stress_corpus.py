@@ -1,7 +1,8 @@
 """Write the QP stress corpus: MPC states whose QPs (49) the solver must get right.
 
 The states and their classes are described in ``auvjax.corpus``; the QPs are rebuilt from them
-where they are used (tests/test_corpus.py, experiments/qp_anchors.py).
+where they are used (tests/test_corpus.py, experiments/qp_anchors.py); the file also holds their
+ProxSuite references (``corpus.references``).
 
     python experiments/stress_corpus.py            # writes tests/data/stress_corpus.npz
 """
@@ -17,9 +18,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from auvjax import cli  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "data", "stress_corpus.npz")
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=OUT, help="the .npz to write (default: tests/data/stress_corpus.npz)")
     args = ap.parse_args(argv)
     cli.fuse_small_loops()
@@ -28,10 +31,13 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     from auvjax import corpus, io
 
+    from auvjax.closedloop import MPC_QP
+
     data = corpus.generate()
+    data["x_ref"], data["relaxed"] = corpus.references(corpus.qps(data), MPC_QP.penalty)
     io.write_npz(args.out, **data)
     counts = ", ".join(f"{c} {int((data['cls'] == i).sum())}" for i, c in enumerate(corpus.CLASSES))
-    print(f"wrote {args.out}: {data['cls'].size} states ({counts})")
+    print(f"wrote {args.out}: {data['cls'].size} states ({counts}), {int(data['relaxed'].sum())} relaxed references")
 
 
 if __name__ == "__main__":

@@ -136,9 +136,10 @@ def make_infeasible(seed, kind, row_kinds):
 @given(seed=seeds, kind=st.sampled_from(("beyond", "contradictory", "empty box")),
        kinds=st.lists(st.sampled_from(ROW_KINDS[:5]), min_size=M, max_size=M))
 def test_infeasible_qps_are_flagged_never_nan(seed, kind, kinds):
-    """Hard rows: never reported solved; INFEASIBLE (the interior point's certificate), x finite. Soft rows (the product's default): RELAXED with a finite x inside the box and a
-    positive violation (rows paid for by the penalty), never NaN. An empty box is INFEASIBLE in
-    both modes (the box is always hard)."""
+    """Hard rows: never reported solved; INFEASIBLE (the interior point's certificate), x finite.
+    Soft rows (the product's default): RELAXED with a finite x inside the box and a positive
+    violation (rows paid for by the penalty), never NaN. An empty box is INFEASIBLE in both modes
+    (the box is always hard)."""
     d = make_infeasible(seed, kind, kinds)
     hard, soft = solve(d, HARD), solve(d, SOFT)
     assert np.all(np.isfinite(hard.x)) and np.all(np.isfinite(soft.x))

@@ -1,0 +1,239 @@
+"""The QP solvers side by side on the stress corpus: accuracy against ProxSuite's references and QPs/s.
+
+Solvers, all in this one process on the same QPs (``auvjax.corpus``, tests/data/stress_corpus.npz):
+auvjax's ``qp.solve`` (generic and with the closed loop's structured operators, cold and warm-started,
+vmapped 16 at a time as in the main job), qpax (a JAX primal-dual interior point, vmapped), jaxopt's
+BoxOSQP (vmapped), and ProxSuite and OSQP in a Python loop (cold). The problem every solver gets is
+the product's: QP (49) with the rows softened by the exact l1 penalty (``qp.Settings.penalty``), which
+a generic solver needs written with explicit slacks t >= 0 (n + m variables); auvjax takes it as it is.
+On the QPs whose reference meets every row (not relaxed) the hard QP is also timed, for the solvers
+that take it directly (``--set feasible``).
+
+    python experiments/qp_anchors.py                 # writes results/qp_anchors.csv
+    python experiments/qp_anchors.py --solvers auvjax,proxsuite --repeats 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from auvjax import cli  # noqa: E402
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+SOLVERS = ("auvjax", "auvjax_structured", "auvjax_warm", "qpax", "jaxopt", "proxsuite", "osqp")
+TOL = 1e-6
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--solvers", default=",".join(SOLVERS), help=f"comma-separated subset of {', '.join(SOLVERS)}")
+    ap.add_argument("--corpus", default=os.path.join(ROOT, "tests", "data", "stress_corpus.npz"),
+                    help="corpus file (experiments/stress_corpus.py writes it)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed repeats per solver (median reported), >= 1")
+    ap.add_argument("--out", default=os.path.join(ROOT, "results", "qp_anchors.csv"), help="CSV to write")
+    args = ap.parse_args(argv)
+    names = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    bad = [s for s in names if s not in SOLVERS]
+    if bad or not names:
+        ap.error(f"--solvers: unknown {', '.join(bad) or '(none given)'}; choose from {', '.join(SOLVERS)}")
+    if args.repeats < 1:
+        ap.error(f"--repeats must be >= 1, got {args.repeats}")
+    if not os.path.isfile(args.corpus):
+        ap.error(f"--corpus: no file {args.corpus!r} (python experiments/stress_corpus.py writes it)")
+    args.solvers = names
+    return args
+
+
+def elastic(H, f, C, l, u, lb, ub, penalty, big=1e20):
+    """The penalty problem with explicit slacks, for one QP (NumPy): variables [x; t], t >= 0,
+    min 1/2 x'Hx + f'x + penalty 1't  s.t.  l - t <= Cx <= u + t, lb <= x <= ub. Returned as
+    (P, q, A, lo, hi) with the box and t >= 0 as rows of A (infinite bounds as +-big)."""
+    import numpy as np
+
+    n, m = f.size, l.size
+    P = np.zeros((n + m, n + m))
+    P[:n, :n] = H
+    q = np.concatenate([f, np.full(m, penalty)])
+    I = np.eye(m)
+    A = np.block([[C, -I], [C, I], [np.eye(n), np.zeros((n, m))], [np.zeros((m, n)), I]])
+    fin = lambda a: np.clip(a, -big, big)  # noqa: E731
+    lo = np.concatenate([np.full(m, -big), fin(l), lb, np.zeros(m)])
+    hi = np.concatenate([fin(u), np.full(m, big), ub, np.full(m, big)])
+    return P, q, A, lo, hi
+
+
+def timed(fn, repeats):
+    """(result, median seconds) of fn() over ``repeats`` runs after one warm-up (compile) call."""
+    import numpy as np
+
+    t0 = time.perf_counter()
+    out = fn()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return out, float(np.median(times)), first
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    cli.fuse_small_loops()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    import pandas as pd
+
+    from auvjax import closedloop, corpus, io, mpc, qp, structure
+    from auvjax.params import PAPER_MPC
+
+    c = corpus.load(args.corpus)
+    Q = corpus.qps(c)
+    A = [np.asarray(a) for a in Q]
+    x_ref, relaxed = c["x_ref"], c["relaxed"]
+    B, n = x_ref.shape
+    S = closedloop.MPC_QP
+    mu = S.penalty
+    rows = []
+
+    def record(solver, subset, x, seconds, first, flagged=None, note=""):
+        idx = np.flatnonzero(~relaxed) if subset == "feasible" else np.arange(B)
+        err = np.max(np.abs(np.asarray(x)[:, :n] - x_ref[idx]), axis=1)
+        row = dict(solver=solver, set=subset, n_qps=idx.size, qps_per_s=idx.size / seconds, first_call_s=first,
+                   max_err=float(err.max()), n_over_tol=int((err > TOL).sum()),
+                   n_reported_unconverged=None if flagged is None else int(np.sum(~np.asarray(flagged))),
+                   n_converged_but_off=None if flagged is None else int(np.sum(np.asarray(flagged) & (err > TOL))),
+                   note=note)
+        rows.append(row)
+        print(f"{solver:18s} {subset:8s} {row['qps_per_s']:8.0f} QPs/s  max err {row['max_err']:.1e}  "
+              f"over 1e-6: {row['n_over_tol']:3d}  {note}", flush=True)
+
+    # auvjax: the product's problem as it is (rows softened inside the solver)
+    def ours(structured, warm):
+        def one(a):
+            q, s, w = a
+            return qp.solve(q, S, w, structure.operators(PAPER_MPC, s, S) if structured else None)
+
+        return jax.jit(lambda q, s, w: jax.lax.map(one, (q, s, w), batch_size=16))
+
+    states = jnp.asarray(c["s"])
+    cold_fn = ours(False, False)
+    if {"auvjax", "auvjax_warm"} & set(args.solvers):
+        r, sec, first = timed(lambda: jax.block_until_ready(cold_fn(Q, states, None)), args.repeats)
+        if "auvjax" in args.solvers:
+            record("auvjax", "all", r.x, sec, first, r.converged, "generic, cold (interior point + polish)")
+        if "auvjax_warm" in args.solvers:
+            W = jax.vmap(lambda x, yb, yc: mpc.shift(PAPER_MPC, qp.Warm(x, yb, yc)))(r.x, r.y_box, r.y_c)
+            fn = ours(False, True)
+            r2, sec, first = timed(lambda: jax.block_until_ready(fn(Q, states, W)), args.repeats)
+            record("auvjax_warm", "all", r2.x, sec, first, r2.converged,
+                   f"generic, warm (shifted solution; ADMM + polish, fallback on {int(np.sum(r2.fallback))})")
+            fs = ours(True, True)
+            r3, sec, first = timed(lambda: jax.block_until_ready(fs(Q, states, W)), args.repeats)
+            record("auvjax_warm", "all", r3.x, sec, first, r3.converged,
+                   f"structured, warm (the closed loop's path; fallback on {int(np.sum(r3.fallback))})")
+    if "auvjax_structured" in args.solvers:
+        fn = ours(True, False)
+        r, sec, first = timed(lambda: jax.block_until_ready(fn(Q, states, None)), args.repeats)
+        record("auvjax_structured", "all", r.x, sec, first, r.converged,
+               f"structured operators, cold (fallback on {int(np.sum(r.fallback))})")
+
+    E = [elastic(*(a[i] for a in A), mu) for i in range(B)]
+    feas = np.flatnonzero(~relaxed)
+
+    def hard(i, big=1e20):
+        H, f, C, l, u, lb, ub = (a[i] for a in A)
+        return H, f, np.vstack([C, np.eye(n)]), np.concatenate([np.clip(l, -big, big), lb]), \
+            np.concatenate([np.clip(u, -big, big), ub])
+
+    if "qpax" in args.solvers:
+        import qpax
+
+        def as_gh(P, q, Am, lo, hi, big=1e19):  # l <= Ax <= u as G x <= h, infinite sides dropped to +-1e6 slack
+            G = np.vstack([Am, -Am])
+            h = np.concatenate([hi, -lo])
+            keep = np.abs(h) < big
+            return P, q, G[keep], h[keep]
+
+        for subset, probs in (("all", E), ("feasible", [hard(i) for i in feas])):
+            gh = [as_gh(*(p if len(p) == 5 else (A[0][0], *p))) if False else None for p in []]
+            if subset == "all":
+                gh = [as_gh(*p) for p in probs]
+            else:
+                gh = [as_gh(A[0][i], A[1][i], p[2], p[3], p[4]) for i, p in zip(feas, probs)]
+            sizes = {g[2].shape for g in gh}
+            if len(sizes) != 1:  # pad rows to one shape (0 x <= 1: inactive)
+                p_max = max(s[0] for s in sizes)
+                gh = [(P, q, np.vstack([G, np.zeros((p_max - G.shape[0], G.shape[1]))]),
+                       np.concatenate([h, np.ones(p_max - h.size)])) for P, q, G, h in gh]
+            P, q, G, h = (jnp.asarray(np.stack(a)) for a in zip(*gh))
+            Aeq, beq = jnp.zeros((len(gh), 0, P.shape[1])), jnp.zeros((len(gh), 0))
+            fn = jax.jit(jax.vmap(lambda P, q, A_, b, G, h: qpax.solve_qp(P, q, A_, b, G, h, solver_tol=1e-9,
+                                                                           max_iter=50)))
+            out, sec, first = timed(lambda: jax.block_until_ready(fn(P, q, Aeq, beq, G, h)), args.repeats)
+            record("qpax", subset, out[0], sec, first, out[4], "solver_tol 1e-9, max_iter 50, vmapped")
+
+    if "jaxopt" in args.solvers:
+        import jaxopt
+
+        for subset, probs in (("all", E), ("feasible", [(A[0][i], A[1][i], *hard(i)[2:]) for i in feas])):
+            P, q, Am, lo, hi = (jnp.asarray(np.stack(a)) for a in zip(*probs))
+            solver = jaxopt.BoxOSQP(tol=1e-9, maxiter=4000, jit=True)
+            fn = jax.jit(jax.vmap(lambda P, q, Am, lo, hi: solver.run(params_obj=(P, q), params_eq=Am,
+                                                                      params_ineq=(lo, hi))))
+            out, sec, first = timed(lambda: jax.block_until_ready(fn(P, q, Am, lo, hi)), args.repeats)
+            conv = np.asarray(out.state.status) == 1  # BoxOSQP.SOLVED
+            record("jaxopt", subset, out.params.primal[0], sec, first, conv, "BoxOSQP tol 1e-9, maxiter 4000, vmapped")
+
+    if "proxsuite" in args.solvers:
+        import proxsuite
+
+        def loop(probs):
+            xs, ok = [], []
+            for P, q, Am, lo, hi in probs:
+                s = proxsuite.proxqp.dense.QP(P.shape[0], 0, Am.shape[0])
+                s.settings.eps_abs, s.settings.eps_rel, s.settings.max_iter = 1e-9, 0.0, 20000
+                s.init(P, q, None, None, Am, lo, hi)
+                s.solve()
+                xs.append(np.array(s.results.x))
+                ok.append(s.results.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED)
+            return np.stack(xs), np.array(ok)
+
+        for subset, probs in (("all", E), ("feasible", [(A[0][i], A[1][i], *hard(i)[2:]) for i in feas])):
+            (x, ok), sec, first = timed(lambda: loop(probs), args.repeats)
+            record("proxsuite", subset, x, sec, first, ok, "dense, cold, eps_abs 1e-9, Python loop")
+
+    if "osqp" in args.solvers:
+        import osqp
+        import scipy.sparse as sp
+
+        def loop(probs):
+            xs, ok = [], []
+            for P, q, Am, lo, hi in probs:
+                s = osqp.OSQP()
+                s.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(Am), lo, hi, eps_abs=1e-9, eps_rel=0.0,
+                        max_iter=20000, polishing=True, verbose=False)
+                res = s.solve(raise_error=False)
+                xs.append(np.asarray(res.x))
+                ok.append(res.info.status_val == 1)
+            return np.stack(xs), np.array(ok)
+
+        for subset, probs in (("all", E), ("feasible", [(A[0][i], A[1][i], *hard(i)[2:]) for i in feas])):
+            (x, ok), sec, first = timed(lambda: loop(probs), args.repeats)
+            record("osqp", subset, x, sec, first, ok, "cold, eps 1e-9, polished, Python loop")
+
+    io.write_csv(pd.DataFrame(rows), args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

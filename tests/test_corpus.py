@@ -1,0 +1,133 @@
+"""The QP stress corpus (``auvjax.corpus``, tests/data/stress_corpus.npz): 480 MPC QPs (49) at states the
+studies reach (nominal, extreme attitudes, velocities at their limits, near the surface and off the path,
+state rows no input meets, recorded sinusoid and edge-of-loss runs), each against its ProxSuite reference.
+
+Tolerance 1e-6 (the product's float64 bound). The references are ProxSuite's at eps_abs 1e-10
+(``corpus.references``), stored with the corpus; ``test_stored_references_are_proxsuites`` re-solves a
+sample here. A relaxed reference (state rows no input meets) is the exact-penalty problem's solution: the
+JAX solver solves the same penalty problem (``qp.Settings.penalty``).
+
+Every path the product uses is checked on all 480: the generic solver cold (the interior point) and
+warm-started (ADMM, polish, interior-point fallback), and the structured operators of the closed loop
+(``structure.operators``) cold and warm. The warm start is the receding-horizon shift (``mpc.shift``) of
+the cold solution, as in the closed loop. Solves are vmapped 16 at a time (the main job's width).
+"""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from auvjax import check, closedloop, corpus, mpc, qp, structure
+from auvjax.params import PAPER_MPC
+
+PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "stress_corpus.npz")
+S = closedloop.MPC_QP  # the closed loop's settings (rho 0.05); the generic default differs only in rho
+TOL64 = 1e-6
+
+
+def _solve(data, warm, states, settings, structured):
+    def one(a):
+        q, w, s = a
+        ops = structure.operators(PAPER_MPC, s, settings) if structured else None
+        return qp.solve(q, settings, w, ops)
+
+    return jax.lax.map(one, (data, warm, states), batch_size=16)
+
+
+_solve_jit = jax.jit(_solve, static_argnums=(3, 4))
+
+
+@pytest.fixture(scope="module")
+def stress():
+    c = corpus.load(PATH)
+    return c, corpus.qps(c)
+
+
+def _run(stress, warm_from, structured, settings=S):
+    c, q = stress
+    warm = None if warm_from is None else jax.vmap(lambda x, yb, yc: mpc.shift(PAPER_MPC, qp.Warm(x, yb, yc)))(
+        warm_from.x, warm_from.y_box, warm_from.y_c)
+    return jax.tree.map(np.asarray, _solve_jit(q, warm, jnp.asarray(c["s"]), settings, structured))
+
+
+@pytest.fixture(scope="module")
+def cold(stress):
+    return _run(stress, None, False)
+
+
+def _assert_all_right(stress, r):
+    c, _ = stress
+    err = np.max(np.abs(r.x - c["x_ref"]), axis=1)
+    bad = np.flatnonzero(err > TOL64)
+    assert bad.size == 0, [(int(i), corpus.CLASSES[c["cls"][i]], float(err[i])) for i in bad[:10]]
+    assert np.all(r.converged) and np.all(r.status == np.where(c["relaxed"], qp.RELAXED, qp.SOLVED))
+    assert np.array_equal(r.relaxed, c["relaxed"])
+
+
+def test_corpus_covers_the_classes(stress):
+    c, q = stress
+    counts = np.bincount(c["cls"], minlength=len(corpus.CLASSES))
+    assert c["cls"].size >= 400 and np.all(counts >= 60)
+    # hard QPs: many active constraints at the references, and relaxed ones in several classes
+    x, A = c["x_ref"], [np.asarray(a) for a in q]
+    at_box = np.isclose(x, A[5], atol=1e-9) | np.isclose(x, A[6], atol=1e-9)
+    Cx = np.einsum("bmn,bn->bm", A[2], x)
+    at_row = np.isclose(Cx, A[3], atol=1e-7) | np.isclose(Cx, A[4], atol=1e-7)
+    assert np.mean(at_box.sum(1) + at_row.sum(1)) >= 15 and np.max(at_box.sum(1) + at_row.sum(1)) >= 40
+    assert len(set(c["cls"][c["relaxed"]])) >= 3 and c["relaxed"].sum() >= 60
+
+
+def test_stored_references_are_proxsuites(stress):
+    """Every 12th QP re-solved by ProxSuite here (cold, eps_abs 1e-10): the stored reference is its
+    solution. 1e-7: the penalty problems are badly scaled (penalty 1e5 against H ~ 1) and ProxSuite's
+    own accuracy on them is about 1e-8."""
+    c, q = stress
+    idx = np.arange(0, c["cls"].size, 12)
+    sub = jax.tree.map(lambda a: a[idx], q)
+    x_ref, relaxed = corpus.references(sub, S.penalty)
+    assert np.array_equal(relaxed, c["relaxed"][idx])
+    assert np.max(np.abs(x_ref - c["x_ref"][idx])) <= 1e-7
+
+
+def test_generic_cold_solves_every_qp(stress, cold):
+    _assert_all_right(stress, cold)
+    assert np.all(cold.fallback)  # cold, no operators: the interior point
+
+
+def test_generic_warm_solves_every_qp(stress, cold):
+    _assert_all_right(stress, _run(stress, cold, False))
+
+
+def test_structured_cold_solves_every_qp(stress):
+    _assert_all_right(stress, _run(stress, None, True))
+
+
+def test_structured_warm_solves_every_qp(stress, cold):
+    r = _run(stress, cold, True)
+    _assert_all_right(stress, r)
+    assert 0 < np.sum(r.fallback) < r.fallback.size  # the ADMM's polish solves some, the fallback the rest
+
+
+def test_relaxed_qps_are_the_penalty_problems_optimum(stress, cold):
+    """On the QPs whose rows no input meets, the objective with the penalty term is ProxSuite's on the
+    same penalty problem (relative 1e-9: the values are up to 1e6, mostly the penalty)."""
+    c, q = stress
+    A = [np.asarray(a)[c["relaxed"]] for a in q]
+    ours = check.objectives(*A[:5], cold.x[c["relaxed"]], S.penalty)
+    ref = check.objectives(*A[:5], c["x_ref"][c["relaxed"]], S.penalty)
+    assert np.all(ours <= ref + 1e-9 * np.abs(ref))
+
+
+def test_no_qp_is_reported_converged_while_off(stress):
+    """A budget too small to finish (8 interior-point iterations, one polish round, no ADMM polish
+    before the fallback) leaves many QPs off; every one of them must be flagged unconverged."""
+    c, _ = stress
+    short = S._replace(ipm_iters=8, polish_rounds=1)
+    r = _run(stress, None, False, short)
+    err = np.max(np.abs(r.x - c["x_ref"]), axis=1)
+    assert np.sum(err > TOL64) >= 50  # the test has teeth
+    assert not np.any(r.converged & (err > TOL64))
+    assert np.all(r.status[~r.converged] != qp.SOLVED)
