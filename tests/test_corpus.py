@@ -58,12 +58,35 @@ def cold(stress):
     return _run(stress, None, False)
 
 
+def _penalty_gap(stress, x):
+    """Penalty-problem objective of x minus the reference's, relative to |reference| (relaxed QPs)."""
+    c, q = stress
+    A = [np.asarray(a)[c["relaxed"]] for a in q]
+    ref = check.objectives(*A[:5], c["x_ref"][c["relaxed"]], S.penalty)
+    return (check.objectives(*A[:5], x[c["relaxed"]], S.penalty) - ref) / np.abs(ref)
+
+
+def _penalty_gap_all(stress, x):
+    gap = np.zeros(x.shape[0])
+    gap[stress[0]["relaxed"]] = _penalty_gap(stress, x)
+    return gap
+
+
 def _assert_all_right(stress, r):
+    """Every QP converged with the reference's status. A QP that meets its rows: within 1e-6 of the
+    reference. A relaxed one is judged on the penalty problem it is: an exact active-set point (the
+    polish's KKT test passed), its objective at most the reference's (relative 1e-10: the objectives, up
+    to 1e6 and mostly penalty, carry rounding of about 1e-11), and within 1e-4 of it. The penalty
+    problems are flat (H >= 0.2 I against penalty terms up to 1e6): on one edge-of-loss QP ProxSuite's
+    solution is 3e-5 from ours with an objective 3e-9 above ours, and it returns to that point when
+    warm-started at ours (docs/solver.md)."""
     c, _ = stress
     err = np.max(np.abs(r.x - c["x_ref"]), axis=1)
-    bad = np.flatnonzero(err > TOL64)
+    bad = np.flatnonzero((err > TOL64) & ~c["relaxed"])
     assert bad.size == 0, [(int(i), corpus.CLASSES[c["cls"][i]], float(err[i])) for i in bad[:10]]
-    assert np.all(r.converged) and np.all(r.status == np.where(c["relaxed"], qp.RELAXED, qp.SOLVED))
+    assert np.all(_penalty_gap(stress, r.x) <= 1e-10) and np.all(err[c["relaxed"]] <= 1e-4)
+    assert np.all(r.converged & r.polished)
+    assert np.all(r.status == np.where(c["relaxed"], qp.RELAXED, qp.SOLVED))
     assert np.array_equal(r.relaxed, c["relaxed"])
 
 
@@ -111,16 +134,6 @@ def test_structured_warm_solves_every_qp(stress, cold):
     assert 0 < np.sum(r.fallback) < r.fallback.size  # the ADMM's polish solves some, the fallback the rest
 
 
-def test_relaxed_qps_are_the_penalty_problems_optimum(stress, cold):
-    """On the QPs whose rows no input meets, the objective with the penalty term is ProxSuite's on the
-    same penalty problem (relative 1e-9: the values are up to 1e6, mostly the penalty)."""
-    c, q = stress
-    A = [np.asarray(a)[c["relaxed"]] for a in q]
-    ours = check.objectives(*A[:5], cold.x[c["relaxed"]], S.penalty)
-    ref = check.objectives(*A[:5], c["x_ref"][c["relaxed"]], S.penalty)
-    assert np.all(ours <= ref + 1e-9 * np.abs(ref))
-
-
 def test_no_qp_is_reported_converged_while_off(stress):
     """A budget too small to finish (8 interior-point iterations, one polish round, no ADMM polish
     before the fallback) leaves many QPs off; every one of them must be flagged unconverged."""
@@ -129,5 +142,20 @@ def test_no_qp_is_reported_converged_while_off(stress):
     r = _run(stress, None, False, short)
     err = np.max(np.abs(r.x - c["x_ref"]), axis=1)
     assert np.sum(err > TOL64) >= 50  # the test has teeth
-    assert not np.any(r.converged & (err > TOL64))
+    off = np.where(c["relaxed"], _penalty_gap_all(stress, r.x) > 1e-10, err > TOL64)
+    assert not np.any(r.converged & off)
     assert np.all(r.status[~r.converged] != qp.SOLVED)
+
+
+def test_float32_every_10th_qp(stress):
+    """float32 (the generic cold path, every 10th QP): finite, inside the box, and every QP reported
+    converged within 1e-3 of the float64 reference (float32 rounding, 6e-8, times the penalty problems'
+    scale of up to 1e5 leaves about 1e-3; measured on all 480: median 3e-6, none converged above 1e-3)."""
+    c, q = stress
+    idx = np.arange(0, c["cls"].size, 10)
+    q32 = jax.tree.map(lambda a: jnp.asarray(a[idx], jnp.float32), q)
+    r = jax.tree.map(np.asarray, _solve_jit(q32, None, jnp.asarray(c["s"][idx], jnp.float32), S, False))
+    x = r.x.astype(np.float64)
+    assert np.all(np.isfinite(x)) and np.all(x >= np.asarray(q32.lb)) and np.all(x <= np.asarray(q32.ub))
+    err = np.max(np.abs(x - c["x_ref"][idx]), axis=1)
+    assert np.sum(r.converged) >= 0.9 * idx.size and np.all(err[r.converged] <= 1e-3)
