@@ -30,7 +30,6 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     from auvjax import corpus, io
-
     from auvjax.closedloop import MPC_QP
 
     data = corpus.generate()
