@@ -27,6 +27,7 @@ from auvjax import cli  # noqa: E402
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 SOLVERS = ("auvjax", "auvjax_structured", "auvjax_warm", "qpax", "jaxopt", "proxsuite", "osqp")
 TOL = 1e-6
+JAXOPT_STRIDE = 8
 
 
 def parse_args(argv=None):
@@ -105,8 +106,8 @@ def main(argv=None):
     mu = S.penalty
     rows = []
 
-    def record(solver, subset, x, seconds, first, flagged=None, note=""):
-        idx = np.flatnonzero(~relaxed) if subset == "feasible" else np.arange(B)
+    def record(solver, subset, x, seconds, first, flagged=None, note="", stride=1):
+        idx = (np.flatnonzero(~relaxed) if subset == "feasible" else np.arange(B))[::stride]
         err = np.max(np.abs(np.asarray(x)[:, :n] - x_ref[idx]), axis=1)
         row = dict(solver=solver, set=subset, n_qps=idx.size, qps_per_s=idx.size / seconds, first_call_s=first,
                    max_err=float(err.max()), n_over_tol=int((err > TOL).sum()),
@@ -126,11 +127,15 @@ def main(argv=None):
         return jax.jit(lambda q, s, w: jax.lax.map(one, (q, s, w), batch_size=16))
 
     states = jnp.asarray(c["s"])
+    feas = np.flatnonzero(~relaxed)
     cold_fn = ours(False, False)
     if {"auvjax", "auvjax_warm"} & set(args.solvers):
         r, sec, first = timed(lambda: jax.block_until_ready(cold_fn(Q, states, None)), args.repeats)
         if "auvjax" in args.solvers:
             record("auvjax", "all", r.x, sec, first, r.converged, "generic, cold (interior point + polish)")
+            fq = jax.tree.map(lambda a: a[feas], Q)
+            rf, sec, first = timed(lambda: jax.block_until_ready(cold_fn(fq, states[feas], None)), args.repeats)
+            record("auvjax", "feasible", rf.x, sec, first, rf.converged, "generic, cold (interior point + polish)")
         if "auvjax_warm" in args.solvers:
             W = jax.vmap(lambda x, yb, yc: mpc.shift(PAPER_MPC, qp.Warm(x, yb, yc)))(r.x, r.y_box, r.y_c)
             fn = ours(False, True)
@@ -148,7 +153,6 @@ def main(argv=None):
                f"structured operators, cold (fallback on {int(np.sum(r.fallback))})")
 
     E = [elastic(*(a[i] for a in A), mu) for i in range(B)]
-    feas = np.flatnonzero(~relaxed)
 
     def hard(i, big=1e20):
         H, f, C, l, u, lb, ub = (a[i] for a in A)
@@ -158,18 +162,17 @@ def main(argv=None):
     if "qpax" in args.solvers:
         import qpax
 
-        def as_gh(P, q, Am, lo, hi, big=1e19):  # l <= Ax <= u as G x <= h, infinite sides dropped to +-1e6 slack
+        def as_gh(P, q, Am, lo, hi, big=1e19):  # lo <= Ax <= hi as G x <= h, the infinite sides dropped
             G = np.vstack([Am, -Am])
             h = np.concatenate([hi, -lo])
             keep = np.abs(h) < big
             return P, q, G[keep], h[keep]
 
-        for subset, probs in (("all", E), ("feasible", [hard(i) for i in feas])):
-            gh = [as_gh(*(p if len(p) == 5 else (A[0][0], *p))) if False else None for p in []]
+        for subset in ("all", "feasible"):
             if subset == "all":
-                gh = [as_gh(*p) for p in probs]
+                gh = [as_gh(*p) for p in E]
             else:
-                gh = [as_gh(A[0][i], A[1][i], p[2], p[3], p[4]) for i, p in zip(feas, probs)]
+                gh = [as_gh(A[0][i], A[1][i], *hard(i)[2:]) for i in feas]
             sizes = {g[2].shape for g in gh}
             if len(sizes) != 1:  # pad rows to one shape (0 x <= 1: inactive)
                 p_max = max(s[0] for s in sizes)
@@ -185,32 +188,40 @@ def main(argv=None):
     if "jaxopt" in args.solvers:
         import jaxopt
 
+        # every 8th QP: BoxOSQP runs its full iteration budget on most of them (slow)
         for subset, probs in (("all", E), ("feasible", [(A[0][i], A[1][i], *hard(i)[2:]) for i in feas])):
-            P, q, Am, lo, hi = (jnp.asarray(np.stack(a)) for a in zip(*probs))
-            solver = jaxopt.BoxOSQP(tol=1e-9, maxiter=4000, jit=True)
+            P, q, Am, lo, hi = (jnp.asarray(np.stack(a[::JAXOPT_STRIDE])) for a in zip(*probs))
+            solver = jaxopt.BoxOSQP(tol=1e-8, maxiter=4000, eq_qp_solve="lu", jit=True)
             fn = jax.jit(jax.vmap(lambda P, q, Am, lo, hi: solver.run(params_obj=(P, q), params_eq=Am,
                                                                       params_ineq=(lo, hi))))
             out, sec, first = timed(lambda: jax.block_until_ready(fn(P, q, Am, lo, hi)), args.repeats)
             conv = np.asarray(out.state.status) == 1  # BoxOSQP.SOLVED
-            record("jaxopt", subset, out.params.primal[0], sec, first, conv, "BoxOSQP tol 1e-9, maxiter 4000, vmapped")
+            record("jaxopt", subset, out.params.primal[0], sec, first, conv,
+                   f"BoxOSQP tol 1e-8, maxiter 4000, LU, vmapped; every {JAXOPT_STRIDE}th QP", JAXOPT_STRIDE)
 
     if "proxsuite" in args.solvers:
         import proxsuite
 
-        def loop(probs):
+        def loop(probs, eps):
             xs, ok = [], []
             for P, q, Am, lo, hi in probs:
                 s = proxsuite.proxqp.dense.QP(P.shape[0], 0, Am.shape[0])
-                s.settings.eps_abs, s.settings.eps_rel, s.settings.max_iter = 1e-9, 0.0, 20000
+                s.settings.eps_abs, s.settings.eps_rel, s.settings.max_iter = eps, 0.0, 20000
+                # ProxSuite's default infeasibility thresholds call some of these feasible QPs infeasible
+                s.settings.eps_primal_inf = s.settings.eps_dual_inf = 1e-20
                 s.init(P, q, None, None, Am, lo, hi)
                 s.solve()
                 xs.append(np.array(s.results.x))
                 ok.append(s.results.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED)
             return np.stack(xs), np.array(ok)
 
-        for subset, probs in (("all", E), ("feasible", [(A[0][i], A[1][i], *hard(i)[2:]) for i in feas])):
-            (x, ok), sec, first = timed(lambda: loop(probs), args.repeats)
-            record("proxsuite", subset, x, sec, first, ok, "dense, cold, eps_abs 1e-9, Python loop")
+        # eps 1e-11 on the feasible QPs only: on the penalty problems it runs to max_iter on many (minutes)
+        for eps, subset, probs in ((1e-9, "all", E), (1e-9, "feasible", None), (1e-11, "feasible", None)):
+            if probs is None:
+                probs = [(A[0][i], A[1][i], *hard(i)[2:]) for i in feas]
+            (x, ok), sec, first = timed(lambda: loop(probs, eps), args.repeats)
+            record("proxsuite", subset, x, sec, first, ok,
+                   f"dense, cold, eps_abs {eps:g}, infeasibility tests off, Python loop")
 
     if "osqp" in args.solvers:
         import osqp
