@@ -56,9 +56,7 @@ def _reference_loop(cfg, plant_p, nominal_p, dist, key):
         qpk = mpc.build_qp(c, cfg.trajectory, s, v, k)
         warm = mpc.shift(c, warm)
         ops = structure.operators(c, s, cfg.qp) if cfg.qp_structure else None  # as closedloop.step
-        sol = jax.lax.cond(k < cfg.cold_steps,
-                           lambda: qp.solve(qpk, cfg.qp._replace(iters=cfg.qp.iters_cold), warm, ops),
-                           lambda: qp.solve(qpk, cfg.qp, warm, ops))
+        sol = qp.solve(qpk, cfg.qp, warm, ops, budget=jnp.where(k < cfg.cold_steps, cfg.qp.iters_cold, cfg.qp.iters))
         u = sol.x[:6]
         vdot = u / c.T
         d = disturbances.velocity(dist, key, k, t)

@@ -92,8 +92,10 @@ def test_stopping_lost_runs_keeps_loss_and_tracked_runs_bit_for_bit():
     ok = ~full.lost
     for f in ("cte_mean", "cte_max", "not_converged_steps", "relaxed_steps"):
         np.testing.assert_array_equal(getattr(stop, f)[ok], getattr(full, f)[ok], err_msg=f)
-    # a stopped run records its skipped QPs as converged: fewer non-converged steps than the full run
-    assert (stop.not_converged_steps[0] < full.not_converged_steps[0]).all()
+    # a stopped run records its skipped QPs as neither relaxed nor unconverged: the full lost run relaxes
+    # state rows after the loss (its QPs all converge: the interior-point fallback), the stopped one fewer
+    assert (stop.relaxed_steps[0] < full.relaxed_steps[0]).all()
+    assert (stop.not_converged_steps[0] <= full.not_converged_steps[0]).all()
 
 
 def ishigami(X, a=7.0, b=0.1):
