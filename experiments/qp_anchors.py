@@ -9,6 +9,7 @@ a generic solver needs written with explicit slacks t >= 0 (n + m variables); au
 On the QPs whose reference meets every row (not relaxed) the hard QP is also timed, for the solvers
 that take it directly (``--set feasible``).
 
+    pip install -e ".[anchors]"                      # qpax, jaxopt, osqp
     python experiments/qp_anchors.py                 # writes results/qp_anchors.csv
     python experiments/qp_anchors.py --solvers auvjax,proxsuite --repeats 1
 """
