@@ -16,7 +16,7 @@ the QP, the plants and the inversion together.
   the box u_min <= U <= u_max (eqs 30-33).
 - ProxSuite dense, one ``QP`` object per seed, ``update`` (with the preconditioner) and ``solve`` every
   step, warm-started explicitly at the previous step's x and row multipliers z. The box is passed as
-  rows of C (NOTES.md: ProxSuite 0.8's box mode and explicit warm starts do not mix). eps_abs = 1e-12:
+  rows of C (ProxSuite 0.8's box mode and explicit warm starts do not mix: docs/solver.md). eps_abs = 1e-12:
   at 1e-10 (and with ``WARM_START_WITH_PREVIOUS_RESULT``) single solutions of the dynamic run were
   up to 6e-6 off a cold solve, which the closed loop carries into the cross-track error.
   The rows are hard here; auvjax softens them with an exact penalty, which gives the same
