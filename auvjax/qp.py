@@ -363,7 +363,6 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
 
     fallback_in = (f, l, u, lb, ub, jnp.arange(m))
 
-    x_a = jnp.zeros(n, dtype)
     if warm is None and not ops_given and settings.cold_ipm:
         x, y_b, y_c, sat, ok_p, converged, cert_i = fallback(fallback_in)
         iters_run = jnp.array(0, jnp.int32)
@@ -462,17 +461,6 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
 _IPM_DELTA = 1e-10
 _IPM_FLOOR = {True: 1e-14, False: 1e-8}
 _HARD_PENALTY = {True: 1e8, False: 1e4}
-
-
-def _complementarity(qp: QP, x, y_b, y_c, sat):
-    """max |y_i| dist_i(x) over the bounds each multiplier pushes against (rows in ``sat`` paid for:
-    skipped); with primal and dual feasibility, a small value makes (x, y) a KKT point."""
-    H, f, C, l, u, lb, ub = qp
-    Cx = C @ x
-    box = jnp.maximum(y_b, 0.0) * (ub - x) + jnp.maximum(-y_b, 0.0) * (x - lb)
-    up = jnp.where(jnp.isfinite(u), jnp.maximum(y_c, 0.0) * jnp.abs(u - Cx), jnp.where(y_c > 0, jnp.inf, 0.0))
-    lo = jnp.where(jnp.isfinite(l), jnp.maximum(-y_c, 0.0) * jnp.abs(Cx - l), jnp.where(y_c < 0, jnp.inf, 0.0))
-    return jnp.maximum(jnp.max(box), jnp.max(jnp.where(sat, 0.0, up + lo), initial=0.0))
 
 
 def _cx(ops: Operators, x):
