@@ -63,7 +63,7 @@ import sys
 import tempfile
 from typing import NamedTuple
 
-from auvjax import params, runstore
+from auvjax import params, runstore, waypoints
 
 # Names defined in JAX modules, repeated so validation does not import JAX (tests/test_reliability.py
 # checks them against trajectories.TRAJECTORIES, disturbances.PAPER, closedloop.PLANTS).
@@ -81,7 +81,9 @@ SEED_SPACE = 2**32  # fold_in folds 32-bit data: seed indices beyond it would re
 # Options that say where and how outputs are shown, or how the work is spread over processes
 # (each process of a multi-process run has its own --process-id), not what is computed.
 OUTPUT_ONLY = ("out", "quiet", "overwrite", "resume", "no_figures", "save_traces", "coordinator", "num_processes",
-               "process_id", "cpu_devices")
+               "process_id", "cpu_devices", "config")
+CONTROLLERS = ("paper", "innerloop", "attitude", "dob")  # closedloop.CONTROLLERS (a test keeps them equal)
+VEHICLES = ("falcon", "bluerov2_heavy")  # the files in auvjax/vehicles/
 
 
 class UsageError(ValueError):
@@ -89,11 +91,85 @@ class UsageError(ValueError):
 
 
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse with one-line errors: ``prog: error: <message> (see --help)``, exit 2."""
+    """argparse with one-line errors: ``prog: error: <message> (see --help)``, exit 2, and a study file.
+
+    ``--config PATH`` (unless ``config=False``) reads any of the parser's options from a TOML file
+    (``seeds = 100``, ``param-error = "all=0.2"``: long names, '-' or '_') or from a run's
+    ``config.json`` (its ``options``, so ``--config run/config.json`` repeats the run); flags on the command
+    line override the file, and an unknown key is refused like an unknown flag.
+    """
+
+    def __init__(self, *args, config: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+        if config:
+            self.add_argument("--config", default=None, metavar="PATH",
+                              help="study file: options as TOML keys (or a run's config.json); flags given here "
+                                   "override it")
 
     def error(self, message):
         line = " ".join(str(message).split())
         self.exit(2, f"{self.prog}: error: {line} (see --help)\n")
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = sys.argv[1:] if args is None else list(args)
+        path = _config_path(args) if any(a.option_strings == ["--config"] for a in self._actions) else None
+        if path is not None:
+            namespace = namespace or argparse.Namespace()
+            for k, v in self._study_file(path).items():
+                setattr(namespace, k, v)
+        return super().parse_known_args(args, namespace)
+
+    def _study_file(self, path: str) -> dict:
+        """The options of a study file, converted like the flags they stand for."""
+        try:
+            with open(path, "rb") as f:
+                raw = f.read()
+        except OSError as e:
+            self.error(f"--config {path!r}: cannot read ({e.strerror})")
+        try:
+            if path.lower().endswith(".json"):
+                doc = json.loads(raw)
+                doc = doc.get("options", doc) if isinstance(doc, dict) else doc
+                if isinstance(doc, dict):
+                    doc.pop("cmd", None)  # sensitivity's subcommand: given on the command line
+            else:
+                doc = params.tomllib.loads(raw.decode())
+        except (ValueError, UnicodeDecodeError) as e:
+            self.error(f"--config {path!r}: not valid {'JSON' if path.lower().endswith('.json') else 'TOML'} ({e})")
+        if not isinstance(doc, dict):
+            self.error(f"--config {path!r}: must hold a table of options")
+        actions = {a.dest: a for a in self._actions
+                   if a.option_strings and a.dest not in ("help", "config") and a.help != argparse.SUPPRESS}
+        out = {}
+        for key, value in doc.items():
+            dest = str(key).replace("-", "_")
+            act = actions.get(dest)
+            flag = f"--{dest.replace('_', '-')}"
+            if act is None:
+                self.error(f"--config {path!r}: unknown option {key!r}")
+            if isinstance(act, argparse._StoreTrueAction):
+                if not isinstance(value, bool):
+                    self.error(f"--config {path!r}: {flag} is a switch: true or false, got {value!r}")
+            elif isinstance(value, (dict, list)):
+                self.error(f"--config {path!r}: {flag} must be a single value, got {value!r}")
+            elif value is not None and act.type is not None:
+                try:
+                    value = act.type(value) if isinstance(value, str) else value
+                except (TypeError, ValueError):
+                    self.error(f"--config {path!r}: {flag}: invalid value {value!r}")
+            out[dest] = value
+        return out
+
+
+def _config_path(args) -> str | None:
+    """The value of the last --config among the command-line arguments (None when absent)."""
+    path = None
+    for i, a in enumerate(args):
+        if a == "--config" and i + 1 < len(args):
+            path = args[i + 1]
+        elif a.startswith("--config="):
+            path = a.split("=", 1)[1]
+    return path
 
 
 @contextlib.contextmanager
@@ -119,7 +195,106 @@ def add_out_options(parser, default=None, resume=False, help_out="output folder"
 def add_devices_option(parser) -> None:
     parser.add_argument("--cpu-devices", type=int, default=0,
                         help="XLA host devices the CPU is split into, the seeds sharded over them (0: one per core; "
-                             "every row is bit-identical for any count)")
+                             "a row's tracking statistics are bit-identical for any count, its QP residual to the "
+                             "last bits)")
+
+
+# The options the experiments share, declared once: dest -> (default, type, help). A script takes the
+# ones it has with ``add_study_options`` (its own defaults where they differ), ``check_study_options``
+# validates them and ``study_config`` turns them into the closed loop's configuration.
+STUDY_OPTIONS = {
+    "seeds": (1000, int, "number of seeds (Monte Carlo samples)"),
+    "base_seed": (0, int, "base PRNG key; seed i uses fold_in(key(base), i)"),
+    "trajectory": ("raster", None, "raster (eq. 64), sinusoid (eq. 65), or a waypoint file PATH.csv with columns "
+                                   "t,x,y,z (s, m, ENU; interpolated linearly, docs/own-vehicle.md)"),
+    "disturbance": ("random", None, "none, random (61), current (62), wave (63), or a sum such as random+current"),
+    "plant": ("dynamic", None, "kinematic (the commanded velocity is the velocity) or dynamic (eqs 9-13, RK4)"),
+    "controller": ("paper", None, "paper (Algorithm 1 as published), innerloop (inner velocity loop, K = 10 1/s), "
+                                  "attitude (innerloop plus attitude and rate weights in the MPC cost) or dob "
+                                  "(innerloop plus a disturbance observer, L = 2 1/s; docs/robustness.md)"),
+    "vehicle": ("falcon", None, f"vehicle file PATH.toml (coefficients of Table 1 by name, optional [mpc] limits "
+                                f"and weights; docs/own-vehicle.md) or a shipped one: {', '.join(VEHICLES)}"),
+    "loss_threshold": (5.0, float, "m: a seed has lost the path when its cross-track error exceeds this after 5 s"),
+    "dtype": ("float64", None, "float64 or float32"),
+    "qp_iters": (100, int, "ADMM iterations per warm-started QP (static)"),
+    "steps": (None, int, "steps per run (default: the whole trajectory)"),
+}
+
+
+def add_study_options(parser, names, **defaults) -> None:
+    """Declare the shared options ``names`` (keys of ``STUDY_OPTIONS``) on ``parser``; ``defaults``
+    replaces a default (``seeds=100``) or a help text (``plant_help="..."``)."""
+    for n in names:
+        default, typ, help_ = STUDY_OPTIONS[n]
+        kw = dict(default=defaults.get(n, default), help=defaults.get(f"{n}_help", help_))
+        if typ is not None:
+            kw["type"] = typ
+        parser.add_argument(f"--{n.replace('_', '-')}", **kw)
+
+
+def check_study_options(a) -> None:
+    """Validate the shared options ``a`` has (raises ``UsageError``); the vehicle and waypoint files are read."""
+    have = vars(a)
+    if "seeds" in have:
+        int_range("--seeds", a.seeds, 1, MAX_SEEDS)
+        seed_range(getattr(a, "seed_start", 0), a.seeds)
+    if "base_seed" in have:
+        int_range("--base-seed", a.base_seed, 0, 2**63 - 1)
+    if "trajectory" in have:
+        trajectory(a.trajectory)
+    if "disturbance" in have:
+        disturbance(a.disturbance)
+    if "plant" in have:
+        plant(a.plant)
+    if "controller" in have:
+        choice("--controller", a.controller, CONTROLLERS)
+    if "vehicle" in have:
+        vehicle(a.vehicle)
+    if "trajectory" in have and waypoints.is_file(a.trajectory):
+        mpc = params.read_vehicle(getattr(a, "vehicle", "falcon"))[1]
+        fast, limit = waypoints.max_speed(waypoints.read(a.trajectory)), min(mpc.X_max[6:9])
+        if fast > limit:
+            warn(f"{os.path.basename(a.trajectory)} asks for up to {fast:.3g} m/s, above the vehicle's "
+                 f"smallest velocity limit ({limit:g} m/s per body axis): the vehicle may fall behind the reference")
+    if "loss_threshold" in have:
+        number("--loss-threshold", a.loss_threshold, lo=0.0, lo_open=True)
+    if "dtype" in have:
+        dtype(a.dtype)
+    if "qp_iters" in have:
+        int_range("--qp-iters", a.qp_iters, 1, MAX_QP_ITERS)
+    if "steps" in have:
+        steps(a.steps)
+
+
+def study_config(a, **overrides):
+    """(``closedloop.SimConfig``, ``VehicleParams``) of checked shared options: the trajectory (built-in
+    or waypoint file), plant, controller, dtype, steps, QP iterations, and the vehicle's coefficients
+    and [mpc] settings. ``overrides`` are further ``SimConfig`` fields. Imports JAX."""
+    from auvjax import closedloop, trajectories
+
+    p, mpc = params.read_vehicle(getattr(a, "vehicle", "falcon"))
+    kw = dict(mpc=mpc, dtype=a.dtype, n_steps=a.steps, qp=closedloop.MPC_QP._replace(iters=a.qp_iters))
+    for n in ("plant", "controller"):
+        if hasattr(a, n):
+            kw[n] = getattr(a, n)
+    if hasattr(a, "trajectory"):
+        kw["trajectory"] = trajectories.get(a.trajectory)
+    kw.update(overrides)
+    return closedloop.SimConfig(**kw), p
+
+
+def vehicle(path: str, option: str = "--vehicle") -> str:
+    """A vehicle file (or shipped name) that ``params.read_vehicle`` accepts."""
+    try:
+        params.read_vehicle(path)
+    except params.VehicleFileError as e:
+        raise UsageError(f"{option}: {e}") from None
+    return path
+
+
+def tag(value: str) -> str:
+    """A file-name part for an option value: a file's name without folder or extension."""
+    return os.path.splitext(os.path.basename(value))[0] if os.sep in value or "." in value else value
 
 
 VECTOR_WIDTH = 16  # --vector-width 0
@@ -210,7 +385,17 @@ def name_list(option: str, text: str, allowed=None) -> list[str]:
 
 
 def trajectory(name: str, option: str = "--trajectory") -> str:
-    return choice(option, name, TRAJECTORIES)
+    """A built-in trajectory name or a waypoint file (``waypoints.read``) lasting at least 12 periods."""
+    if not waypoints.is_file(name):
+        return choice(option, name, TRAJECTORIES + ("PATH.csv",))
+    try:
+        w = waypoints.read(name)
+    except waypoints.WaypointFileError as e:
+        raise UsageError(f"{option}: {e}") from None
+    if round(w.duration / params.PAPER_MPC.T) < 12:
+        raise UsageError(f"{option}: {os.path.basename(name)} lasts {w.duration:g} s; at least "
+                         f"{12 * params.PAPER_MPC.T:g} s (12 periods: the statistics start after 5 s)")
+    return name
 
 
 def plant(name: str, option: str = "--plant") -> str:

@@ -33,6 +33,9 @@ HIST_EDGES = np.concatenate([[0.0], np.logspace(-6, 3, 181)])
 class MCConfig:
     """Static Monte Carlo settings.
 
+    vehicle: the controller's model and the plant before perturbation (``params.load_vehicle``), a
+    NamedTuple of floats (static: its numbers are constants of the compiled program, as Table 1's are).
+
     vector_width: seeds computed together by ``vmap`` inside a batch (``lax.map`` over the
     groups). A seed's results are bit-identical whatever the batch size (a multiple of the
     width), chunk or ``seed_start``: a vmapped while loop freezes finished lanes, so a lane does
@@ -50,6 +53,7 @@ class MCConfig:
     param_error: tuple[tuple[str, float], ...] = ()  # from parse_param_error
     vector_width: int = 1
     loss_threshold_m: float = 5.0
+    vehicle: VehicleParams = FALCON  # the nominal model; each seed's plant perturbs it by param_error
 
     def __post_init__(self):
         if self.vector_width < 1:
@@ -228,8 +232,8 @@ def batches(seed_start: int, n_seeds: int, batch_size: int):
 def _trace_seed(cfg: MCConfig, dist, base_key, seed, fractions=None) -> closedloop.Trace:
     keys = seed_keys(base_key, seed)
     scales = draw_scales(keys.params, cfg.param_error, fractions)
-    plant = perturb(jax.tree.map(jnp.asarray, FALCON), cfg.param_error, scales)
-    return closedloop.simulate_traced(cfg.sim, plant, FALCON, dist, keys.disturbance)
+    plant = perturb(jax.tree.map(jnp.asarray, cfg.vehicle), cfg.param_error, scales)
+    return closedloop.simulate_traced(cfg.sim, plant, cfg.vehicle, dist, keys.disturbance)
 
 
 _traces_jit = jax.jit(lambda cfg, dist, key, seeds: jax.vmap(lambda i: _trace_seed(cfg, dist, key, i))(seeds),
@@ -285,6 +289,6 @@ def hist_quantiles(counts: np.ndarray, qs) -> np.ndarray:
 def run_seed_scaled(cfg: MCConfig, dist: DisturbanceParams, base_key, seed, names, scales) -> SeedResult:
     """One seed with given plant scale factors (coefficient ``names[i]`` times ``scales[i]``, not drawn):
     the seed's disturbance key and ``run_seed``'s reduction, for sensitivity designs. ``cfg.param_error`` is unused."""
-    plant = perturb(jax.tree.map(jnp.asarray, FALCON), tuple((n, 0.0) for n in names), scales)
-    tr = closedloop.simulate_traced(cfg.sim, plant, FALCON, dist, seed_keys(base_key, seed).disturbance)
+    plant = perturb(jax.tree.map(jnp.asarray, cfg.vehicle), tuple((n, 0.0) for n in names), scales)
+    tr = closedloop.simulate_traced(cfg.sim, plant, cfg.vehicle, dist, seed_keys(base_key, seed).disturbance)
     return reduce_trace(cfg, scales, tr)

@@ -72,6 +72,8 @@ VEHICLE_TABLES = {
     "quadratic_damping": ("X_vxvx", "Y_vyvy", "Z_vzvz", "K_wxwx", "M_wywy", "N_wzwz"),
 }
 VEHICLE_META = ("name", "source")
+# the optional [mpc] table: the Section 4 settings that belong to a vehicle (its limits and weights)
+VEHICLE_MPC = ("qy", "qu", "u_max", "X_min", "X_max")
 
 
 class VehicleFileError(ValueError):
@@ -88,6 +90,23 @@ def load_vehicle(path: str) -> VehicleParams:
         The ``VehicleParams`` (every coefficient as the float the file spells).
 
     Raises:
+        VehicleFileError: see ``read_vehicle``.
+    """
+    return read_vehicle(path)[0]
+
+
+def read_vehicle(path: str, mpc: MPCConfig | None = None) -> tuple[VehicleParams, MPCConfig]:
+    """A vehicle file's coefficients and its MPC settings.
+
+    Args:
+        path: as ``load_vehicle``.
+        mpc: the settings the file's optional [mpc] table (qy, qu, u_max, X_min, X_max) replaces
+            entries of; ``PAPER_MPC`` when None.
+
+    Returns:
+        (``VehicleParams``, ``MPCConfig``): the settings are ``mpc`` itself when the file has no [mpc].
+
+    Raises:
         VehicleFileError: unreadable or malformed TOML, a missing or unknown key, a value that is not a
             finite number, a non-positive mass, buoyancy, gravity or inertia, or a mass matrix
             M = M_RB + M_A that is not positive definite (a diagonal entry m - X_dvx, ..., Iz - N_dwz <= 0).
@@ -102,9 +121,9 @@ def load_vehicle(path: str) -> VehicleParams:
         raise VehicleFileError(f"{where}: cannot read ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise VehicleFileError(f"{where}: not valid TOML ({e})") from None
-    unknown = [k for k in doc if k not in VEHICLE_TABLES and k not in VEHICLE_META]
+    unknown = [k for k in doc if k not in VEHICLE_TABLES and k not in VEHICLE_META and k != "mpc"]
     if unknown:
-        raise VehicleFileError(f"{where}: unknown key {unknown[0]!r}; tables: {', '.join(VEHICLE_TABLES)}")
+        raise VehicleFileError(f"{where}: unknown key {unknown[0]!r}; tables: {', '.join(VEHICLE_TABLES)}, mpc")
     values = {}
     for table, names in VEHICLE_TABLES.items():
         t = doc.get(table)
@@ -128,7 +147,33 @@ def load_vehicle(path: str) -> VehicleParams:
         if not values[rigid] - values[added] > 0.0:
             raise VehicleFileError(f"{where}: M not positive definite: {rigid} - {added} = "
                                    f"{values[rigid] - values[added]!r} <= 0")
-    return VehicleParams(**values)
+    return VehicleParams(**values), _vehicle_mpc(where, doc.get("mpc", {}), PAPER_MPC if mpc is None else mpc)
+
+
+def _vehicle_mpc(where: str, t, base: MPCConfig) -> MPCConfig:
+    if not isinstance(t, dict):
+        raise VehicleFileError(f"{where}: mpc must be a table [mpc]")
+    extra = [k for k in t if k not in VEHICLE_MPC]
+    if extra:
+        raise VehicleFileError(f"{where}: unknown key mpc.{extra[0]}; allowed: {', '.join(VEHICLE_MPC)}")
+    kw = {}
+    for k, x in t.items():
+        size = {"qy": None, "qu": None, "u_max": 6}.get(k, 12)
+        xs = [x] if size is None else x
+        if (not isinstance(xs, list) or (size is not None and len(xs) != size)
+                or any(isinstance(e, bool) or not isinstance(e, (int, float)) or math.isnan(e) for e in xs)):
+            want = "a number" if size is None else f"a list of {size} numbers"
+            raise VehicleFileError(f"{where}: mpc.{k} must be {want}, got {x!r}")
+        kw[k] = float(x) if size is None else tuple(float(e) for e in xs)
+    for k in ("qy", "qu"):
+        if k in kw and not (0.0 < kw[k] < INF):
+            raise VehicleFileError(f"{where}: mpc.{k} must be a finite number > 0, got {kw[k]!r}")
+    if not kw:
+        return base
+    try:
+        return dataclasses.replace(base, **kw)
+    except ValueError as e:
+        raise VehicleFileError(f"{where}: mpc: {e}") from None
 
 # Coefficient groups, used by the perturbation specs of later experiments.
 ADDED_MASS = ("X_dvx", "Y_dvy", "Z_dvz", "K_dwx", "M_dwy", "N_dwz")

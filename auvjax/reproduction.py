@@ -14,7 +14,7 @@ import dataclasses
 
 import numpy as np
 
-from auvjax.params import PAPER_MPC, MPCConfig
+from auvjax.params import PAPER_MPC, MPCConfig, read_vehicle
 
 DISTURBANCES = ("none", "random", "current", "wave")
 # (max, min, mean) in m after 5 s, Tables 2 (raster) and 3 (sinusoid)
@@ -54,21 +54,23 @@ def percentile_of(sample, value) -> float:
     return float(100.0 * (np.sum(x < value) + 0.5 * np.sum(x == value)) / x.size)
 
 
-def run_table(traj: str, plant: str, reading: str, dtype: str, seed: int, steps=None, controller: str = "paper"):
+def run_table(traj: str, plant: str, reading: str, dtype: str, seed: int, steps=None, controller: str = "paper",
+              vehicle: str = "falcon"):
     """The four disturbance runs of one table (trajectory, plant, reading) in one vmapped call, the
-    random one with key(seed). Returns (SimConfig, {disturbance: Trace of NumPy arrays})."""
+    random one with key(seed), on ``vehicle`` (a file or shipped name, ``params.read_vehicle``; the reading
+    applies to its MPC settings). Returns (SimConfig, {disturbance: Trace of NumPy arrays})."""
     import jax
     import jax.numpy as jnp
 
     from auvjax import closedloop, disturbances, trajectories
-    from auvjax.params import FALCON
 
-    cfg = closedloop.SimConfig(mpc=mpc_config(reading), trajectory=trajectories.get(traj), plant=plant, dtype=dtype,
-                               n_steps=steps, controller=controller)
+    p, mpc = read_vehicle(vehicle)
+    cfg = closedloop.SimConfig(mpc=mpc_config(reading, mpc), trajectory=trajectories.get(traj), plant=plant,
+                               dtype=dtype, n_steps=steps, controller=controller)
     dists = [disturbances.parse(d) for d in DISTURBANCES]
     stacked = jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *dists)
     key = jax.random.key(seed)
-    tr = jax.tree.map(np.asarray, jax.vmap(lambda d: closedloop.simulate(cfg, FALCON, FALCON, d, key))(stacked))
+    tr = jax.tree.map(np.asarray, jax.vmap(lambda d: closedloop.simulate(cfg, p, p, d, key))(stacked))
     return cfg, {d: jax.tree.map(lambda a, i=i: a[i], tr) for i, d in enumerate(DISTURBANCES)}
 
 
@@ -108,7 +110,7 @@ PERCENTILE_BATCH = 100  # seeds per compiled call of the percentile runs
 
 
 def per_seed_random(traj: str, reading: str, n_seeds: int, steps=None, controller: str = "paper",
-                    quiet: bool = False) -> dict:
+                    quiet: bool = False, vehicle: str = "falcon") -> dict:
     """Per-seed max, min and mean after 5 s of ``n_seeds`` random-disturbance runs on the kinematic plant
     (seed i: ``montecarlo.seed_keys(key(0), i)``, the engine's keys): {metric: (n_seeds,) array}."""
     import jax
@@ -117,10 +119,11 @@ def per_seed_random(traj: str, reading: str, n_seeds: int, steps=None, controlle
 
     from auvjax import closedloop, disturbances, montecarlo, trajectories
 
-    sim = closedloop.SimConfig(mpc=mpc_config(reading), trajectory=trajectories.get(traj), plant="kinematic",
+    p, mpc = read_vehicle(vehicle)
+    sim = closedloop.SimConfig(mpc=mpc_config(reading, mpc), trajectory=trajectories.get(traj), plant="kinematic",
                                n_steps=steps, controller=controller)
     batch = min(PERCENTILE_BATCH, n_seeds)
-    cfg = montecarlo.MCConfig(sim=sim, vector_width=int(np.gcd(batch, 16)))
+    cfg = montecarlo.MCConfig(sim=sim, vector_width=int(np.gcd(batch, 16)), vehicle=p)
     dist, key = disturbances.parse("random"), jax.random.key(0)
     out = {m: [] for m in METRICS}
     for lo in tqdm(range(0, n_seeds, batch), desc=f"{traj} seeds", unit="batch", disable=quiet):

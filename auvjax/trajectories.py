@@ -1,11 +1,15 @@
-"""Desired trajectories Y_d(t) (eq. 14): raster scan (64), sinusoid (65), or any traceable t -> position."""
+"""Desired trajectories Y_d(t) (eq. 14): raster scan (64), sinusoid (65), a waypoint file, or any
+traceable t -> position."""
 
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Callable
 
 import jax.numpy as jnp
+
+from auvjax import waypoints
 
 
 def raster(t):
@@ -45,12 +49,36 @@ class Trajectory:
         return int(round(self.duration / T))
 
 
+@dataclasses.dataclass(frozen=True)
+class Polyline:
+    """Linear interpolation in time between waypoints, continued along the last segment past the end
+    (``waypoints`` says why linear). Compared and hashed by value: one compile per path."""
+
+    t: tuple[float, ...]
+    p: tuple[tuple[float, float, float], ...]
+
+    def __call__(self, t):
+        dt = jnp.promote_types(jnp.result_type(t), jnp.float32)
+        ts, ps = jnp.asarray(self.t, dt), jnp.asarray(self.p, dt)
+        i = jnp.clip(jnp.searchsorted(ts, t, side="right") - 1, 0, ts.shape[0] - 2)
+        a = (t - ts[i]) / (ts[i + 1] - ts[i])
+        return ps[i] + a * (ps[i + 1] - ps[i])
+
+
+def from_waypoints(name: str, w: waypoints.Waypoints) -> Trajectory:
+    """The trajectory of a waypoint file's contents (``waypoints.read``); it lasts until the last waypoint."""
+    return Trajectory(name, Polyline(w.t, w.p), w.duration)
+
+
 RASTER = Trajectory("raster", raster, 220.0)
 SINUSOID = Trajectory("sinusoid", sinusoid, 100.0)
 TRAJECTORIES = {"raster": RASTER, "sinusoid": SINUSOID}
 
 
 def get(name: str) -> Trajectory:
+    """A built-in trajectory by name, or the waypoint file ``name`` (a path ending in .csv)."""
+    if waypoints.is_file(name):
+        return from_waypoints(os.path.splitext(os.path.basename(name))[0], waypoints.read(name))
     if name not in TRAJECTORIES:
         raise ValueError(f"trajectory must be one of {sorted(TRAJECTORIES)}, got {name!r}")
     return TRAJECTORIES[name]

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import os
-import platform
 import sys
 import time
 
@@ -36,7 +35,6 @@ SUMMARY_METRICS = ("cte_mean_m", "cte_max_m", "cte_min_m", "cte_rms_m", "cte_fin
                    "qp_check_max_err", "state_limit_relaxed_steps", "qp_not_converged_steps")
 CHECK_TOL = {"float64": 1e-6, "float32": 1e-4}
 CHECK_DIGITS = 12  # ProxSuite check errors are reported to 1e-12 (the reference is solved to eps_abs 1e-12)
-CONTROLLERS = ("paper", "innerloop", "attitude", "dob")  # closedloop.CONTROLLERS (tests keep them equal)
 
 
 def build_parser():
@@ -44,25 +42,15 @@ def build_parser():
     p = cli.ArgumentParser(prog="monte_carlo.py", description=__doc__.split("\n\n")[0],
                            epilog=__doc__.split("\n\n", 1)[1],
                            formatter_class=lambda prog: f(prog, max_help_position=32))
-    p.add_argument("--seeds", type=int, default=1000, help="number of seeds (Monte Carlo samples)")
+    cli.add_study_options(p, ("seeds",))
     p.add_argument("--seed-start", type=int, default=0, help="first seed index; seed i is the same run in any chunk")
-    p.add_argument("--base-seed", type=int, default=0, help="base PRNG key; seed i uses fold_in(key(base), i)")
-    p.add_argument("--trajectory", default="raster", help="raster (eq. 64) or sinusoid (eq. 65)")
-    p.add_argument("--disturbance", default="random",
-                   help="none, random (61), current (62), wave (63), or a sum such as random+current")
-    p.add_argument("--plant", default="dynamic", help="kinematic or dynamic (eqs 9-13, RK4)")
-    p.add_argument("--controller", default="paper",
-                   help="paper (Algorithm 1 as published), innerloop (inner velocity loop, K = 10 1/s) or "
-                        "attitude (innerloop plus attitude and rate weights in the MPC cost) or dob (innerloop plus a "
-                        "disturbance observer that cancels the estimated model residual, L = 2 1/s)")
-    p.add_argument("--loss-threshold", type=float, default=5.0,
-                   help="m: a seed is lost when its cross-track error exceeds this after 5 s")
+    cli.add_study_options(p, ("base_seed", "trajectory", "disturbance", "plant", "controller", "vehicle",
+                              "loss_threshold"))
     p.add_argument("--param-error", default=DEFAULT_PARAM_ERROR,
                    help="relative plant-coefficient errors, uniform +-fraction, e.g. added_mass=0.2,damping=0.3; "
                         "groups: added_mass, linear_damping, quadratic_damping, damping, mass, buoyancy, cob, "
                         "restoring, all, or any coefficient name; 'none' for the nominal plant")
-    p.add_argument("--dtype", default="float64", help="float64 or float32")
-    p.add_argument("--qp-iters", type=int, default=100, help="ADMM iterations per warm-started QP (static)")
+    cli.add_study_options(p, ("dtype", "qp_iters"))
     p.add_argument("--check", default="all",
                    help="ProxSuite check: 'all' QPs, K = all QPs of the first K seeds, or 'none' "
                         "(diverged seeds are not checked)")
@@ -73,7 +61,7 @@ def build_parser():
                         "row is bit-identical in every run of the same width, whatever the batch size or chunk; "
                         "other widths agree to about 1e-12")
     p.add_argument("--save-traces", type=int, default=0, help="keep full time series of the first K seeds (traces.npz)")
-    p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole trajectory)")
+    cli.add_study_options(p, ("steps",))
     cli.add_devices_option(p)
     cli.add_out_options(p, resume=True,
                         help_out="output folder (default: results/monte_carlo/<trajectory>_<disturbance>_<plant>_"
@@ -90,21 +78,11 @@ def build_parser():
 
 def validate(a):
     """Every check before any work or any file, without importing JAX; raises cli.UsageError."""
-    cli.int_range("--seeds", a.seeds, 1, cli.MAX_SEEDS)
-    cli.seed_range(a.seed_start, a.seeds)
-    cli.int_range("--base-seed", a.base_seed, 0, 2**63 - 1)
+    cli.check_study_options(a)
     cli.int_range("--batch-size", a.batch_size, 1, cli.MAX_BATCH)
     cli.int_range("--cpu-devices", a.cpu_devices, 0, 256)
-    cli.int_range("--qp-iters", a.qp_iters, 1, cli.MAX_QP_ITERS)
     cli.int_range("--vector-width", a.vector_width, 0, cli.MAX_BATCH)
     cli.int_range("--save-traces", a.save_traces, 0, cli.MAX_BATCH)
-    cli.steps(a.steps)
-    cli.trajectory(a.trajectory)
-    cli.disturbance(a.disturbance)
-    cli.plant(a.plant)
-    cli.choice("--controller", a.controller, CONTROLLERS)
-    cli.number("--loss-threshold", a.loss_threshold, lo=0.0, lo_open=True)
-    cli.dtype(a.dtype)
     cli.count_or_all("--check", a.check)
     perr = cli.param_error(a.param_error)
     cli.int_range("--num-processes", a.num_processes, 1, 4096)
@@ -118,8 +96,9 @@ def validate(a):
     if a.out is None:
         tag = a.param_error.replace("=", "").replace(",", "-").replace(".", "p")
         ctrl = "" if a.controller == "paper" else f"_{a.controller}"
-        a.out = os.path.join("results", "monte_carlo",
-                             f"{a.trajectory}_{a.disturbance}_{a.plant}{ctrl}_{tag}_{a.dtype}_s{a.seeds}")
+        veh = "" if a.vehicle == "falcon" else f"_{cli.tag(a.vehicle)}"
+        a.out = os.path.join("results", "monte_carlo", f"{cli.tag(a.trajectory)}_{a.disturbance}_{a.plant}{ctrl}{veh}_"
+                                                       f"{tag}_{a.dtype}_s{a.seeds}")
     return perr
 
 
@@ -230,18 +209,14 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
     import pandas as pd
-    import proxsuite
     from tqdm import tqdm
 
-    from auvjax import closedloop, disturbances, io, montecarlo, runstore, trajectories
-    from auvjax.params import FALCON
-
-    traj, dist = trajectories.get(args.trajectory), disturbances.parse(args.disturbance)
-    sim = closedloop.SimConfig(trajectory=traj, plant=args.plant, dtype=args.dtype, n_steps=args.steps,
-                               qp=closedloop.MPC_QP._replace(iters=args.qp_iters), controller=args.controller)
+    from auvjax import closedloop, disturbances, io, montecarlo, runstore
+    sim, vehicle = cli.study_config(args)
+    traj, dist = sim.trajectory, disturbances.parse(args.disturbance)
     width = cli.vector_width(args.vector_width, args.batch_size)
     cfg = montecarlo.MCConfig(sim=sim, param_error=perr, vector_width=width,
-                              loss_threshold_m=args.loss_threshold)
+                              loss_threshold_m=args.loss_threshold, vehicle=vehicle)
     base_key = jax.random.key(args.base_seed)
     n_check = args.seeds if args.check == "all" else 0 if args.check == "none" else min(int(args.check), args.seeds)
     tol = CHECK_TOL[args.dtype]
@@ -326,10 +301,8 @@ def main(argv=None):
                     p99_err=float(np.quantile(errs, 0.99)) if errs.size else None,
                     n_over_tolerance=int((errs > tol).sum()))
     n_div, n_lost = int(per_seed.diverged.sum()), int(per_seed.lost.sum())
-    config = dict(options=vars(args), param_error=dict(perr), git_commit=commit,
-                  versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
-                                proxsuite=getattr(proxsuite, "__version__", "unknown"), pandas=pd.__version__),
-                  device=str(jax.devices()[0]), n_local_devices=len(jax.local_devices()), vector_width=width,
+    config = dict(options=options, param_error=dict(perr), vehicle=vehicle._asdict(), **cli.provenance(commit),
+                  n_local_devices=len(jax.local_devices()), vector_width=width,
                   wall_s=wall, first_batch_s_incl_compile=compile_s,
                   seeds_per_s=args.seeds / wall, batches_resumed=n_loaded, n_diverged=n_div, n_lost=n_lost,
                   qp_check=qp_check,
@@ -355,12 +328,12 @@ def main(argv=None):
     if not args.no_figures:
         from auvjax import plots
 
-        nominal = jax.tree.map(np.asarray, closedloop.simulate(sim, FALCON, FALCON, disturbances.DisturbanceParams()))
+        nominal = jax.tree.map(np.asarray, closedloop.simulate(sim, vehicle, vehicle, disturbances.DisturbanceParams()))
         plots.mc_cte_band(nominal.t, q, nominal.cte, f"{len(ok)} seeds", os.path.join(args.out, "cte_time.png"))
         plots.mc_histograms(ok, os.path.join(args.out, "cte_hist.png"))
         ref = np.asarray(jax.vmap(traj)(jnp.asarray(nominal.t)))
         plots.paths_3d({f"seed {args.seed_start + i}": {"s": paths_s[i]} for i in range(k_paths)}, ref,
-                       f"{args.trajectory}, {args.plant} plant, first {k_paths} seeds",
+                       f"{traj.name}, {args.plant} plant, first {k_paths} seeds",
                        os.path.join(args.out, "paths_3d.png"))
     store.finish()
 

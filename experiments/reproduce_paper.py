@@ -28,7 +28,7 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from auvjax import cli, reproduction  # noqa: E402  (plain Python: options are checked before JAX is imported)
+from auvjax import cli, params, reproduction  # noqa: E402  (plain Python: options are checked before JAX is imported)
 
 TOOL = "reproduce_paper"
 PLANTS = ("kinematic", "dynamic")
@@ -52,13 +52,14 @@ def parse_args(argv=None):
                         "default: %(default)s")
     p.add_argument("--check", choices=("all", "none"), default="all",
                    help="solve every QP again with ProxSuite and report the largest difference; default: all")
-    p.add_argument("--steps", type=int, default=None,
-                   help="limit each run to this many steps (smoke test; tables then differ)")
+    cli.add_study_options(p, ("steps",),
+                          steps_help="limit each run to this many steps (smoke test; tables then differ)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--plants", default=",".join(PLANTS),
                    help="comma-separated plants to run (kinematic, dynamic); the tables hold their rows only")
-    p.add_argument("--controller", default="paper",
-                   help="paper (the published method; the tables compare it), innerloop, attitude or dob")
+    cli.add_study_options(p, ("controller", "vehicle"),
+                          controller_help="paper (the published method; the tables compare it), innerloop, attitude "
+                                          "or dob")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     cli.add_out_options(p, default="results")
     args = p.parse_args(argv)
@@ -66,9 +67,8 @@ def parse_args(argv=None):
         cli.int_range("--seed", args.seed, 0, 2**63 - 1)
         args.readings = cli.name_list("--bounds", args.bounds, READINGS)
         cli.int_range("--percentile-seeds", args.percentile_seeds, 0, cli.MAX_SEEDS)
-        cli.choice("--controller", args.controller, ("paper", "innerloop", "attitude", "dob"))
+        cli.check_study_options(args)
         args.plants = cli.name_list("--plants", args.plants, PLANTS)
-        cli.steps(args.steps)
         args.run_options = cli.options(args)
         args.out_state = cli.check_out(args.out, TOOL, args.run_options, cli.defaults(p), overwrite=args.overwrite)
     return args
@@ -93,7 +93,8 @@ def main(argv=None):
         jobs += [("raster", p, args.readings[0], "float32") for p in args.plants]
     rows, readings, checks = [], [], []
     for traj, plant, reading, dtype in tqdm(jobs, desc="table runs", unit="batch", disable=args.quiet):
-        cfg, traces = reproduction.run_table(traj, plant, reading, dtype, args.seed, args.steps, args.controller)
+        cfg, traces = reproduction.run_table(traj, plant, reading, dtype, args.seed, args.steps, args.controller,
+                                             args.vehicle)
         if dtype == "float64":
             for d, tr in traces.items():
                 for window, strict in WINDOWS.items():
@@ -114,7 +115,8 @@ def main(argv=None):
         io.write_csv(pd.DataFrame(checks), os.path.join(args.out, "qp_check.csv"))
     if args.percentile_seeds:
         per_seed = {traj: reproduction.per_seed_random(traj, args.readings[0], args.percentile_seeds,
-                                                       args.steps, args.controller, quiet=args.quiet)
+                                                       args.steps, args.controller, quiet=args.quiet,
+                                                       vehicle=args.vehicle)
                     for traj in TABLES}
         pct = reproduction.percentile_table(per_seed, args.percentile_seeds)
         io.write_csv(pct, os.path.join(args.out, "paper_percentiles.csv"))
@@ -122,7 +124,8 @@ def main(argv=None):
             plots.paper_percentiles(per_seed, os.path.join(args.out, "figures", "paper_percentiles.png"))
     io.write_json(dict(options=args.run_options, wall_s=time.time() - t_start, window="t > 5 s",
                        readings={r: list(reproduction.READINGS[r]) for r in args.readings},
-                       **cli.provenance(commit)), os.path.join(args.out, CONFIG))
+                       vehicle=params.load_vehicle(args.vehicle)._asdict(), **cli.provenance(commit)),
+                 os.path.join(args.out, CONFIG))
     pd.set_option("display.width", 160)
     for traj in TABLES:
         print(f"\n{traj} ({TABLES[traj]}):")

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 
@@ -40,7 +39,6 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from auvjax import cli, params  # noqa: E402  (plain Python: validation runs before JAX is imported)
 
 TOOL = "robustness"
-CONTROLLERS = ("paper", "innerloop", "attitude", "dob")  # closedloop.CONTROLLERS (a test keeps them equal)
 GROUPS = ("all", "added_mass", "linear_damping", "quadratic_damping", "restoring")  # robustness.GROUPS
 ERRORS = "0,0.005,0.01,0.02,0.05,0.1,0.2,0.3,0.5,0.7,0.9"
 CHECK_TOL = {"float64": 1e-6, "float32": 1e-4}
@@ -54,29 +52,23 @@ def build_parser():
     f = argparse.ArgumentDefaultsHelpFormatter
     p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                            formatter_class=lambda prog: f(prog, max_help_position=32))
-    p.add_argument("--seeds", type=int, default=100, help="seeds per (controller, group, error) point")
-    p.add_argument("--base-seed", type=int, default=0, help="base PRNG key; seed i uses fold_in(key(base), i)")
+    cli.add_study_options(p, ("seeds", "base_seed"), seeds=100, seeds_help="seeds per (controller, group, error) point")
     p.add_argument("--errors", default=ERRORS, help="comma-separated relative error sizes e (fractions in [0, 1))")
     p.add_argument("--groups", default="all",
                    help="comma-separated coefficient groups (any --param-error group of monte_carlo.py); "
                         "'all' = added mass, damping and restoring")
-    p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated controller variants")
-    p.add_argument("--loss-threshold", type=float, default=5.0,
-                   help="m: a seed is lost when its cross-track error exceeds this after 5 s")
+    p.add_argument("--controllers", default=",".join(cli.CONTROLLERS), help="comma-separated controller variants")
+    cli.add_study_options(p, ("loss_threshold",))
     p.add_argument("--inner-gain", type=float, default=10.0, help="K (1/s) of the inner velocity loop")
     p.add_argument("--obs-gain", type=float, default=2.0,
                    help="dob variant: disturbance-observer bandwidth L (1/s) per axis")
     p.add_argument("--q-att", type=float, default=1.0, help="attitude variant: weight on roll, pitch, yaw error")
     p.add_argument("--q-rate", type=float, default=1.0, help="attitude variant: weight on the angular rates")
-    p.add_argument("--trajectory", default="raster", help="raster (eq. 64) or sinusoid (eq. 65)")
-    p.add_argument("--disturbance", default="random", help="none, random (61), current (62), wave (63), or a sum")
-    p.add_argument("--plant", default="dynamic", help="kinematic or dynamic")
-    p.add_argument("--dtype", default="float64", help="float64 or float32")
-    p.add_argument("--qp-iters", type=int, default=100, help="ADMM iterations per warm-started QP")
+    cli.add_study_options(p, ("trajectory", "disturbance", "plant", "vehicle", "dtype", "qp_iters"))
     p.add_argument("--dense-qp", action="store_true",
                    help="solve every QP with the generic dense path (the attitude variant always does: its H "
                         "depends on the attitude); default: the structured constant-H path where it applies")
-    p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole trajectory)")
+    cli.add_study_options(p, ("steps",))
     p.add_argument("--batch-size", type=int, default=50, help="seeds per compiled batch")
     p.add_argument("--check", default="1",
                    help="ProxSuite check of every QP of those of the first K seeds of each point that kept the "
@@ -105,9 +97,7 @@ def build_parser():
 
 def validate(a):
     """Every check before any work or file (one line on stderr, exit 2); returns (errors, groups, controllers)."""
-    cli.int_range("--seeds", a.seeds, 1, cli.MAX_SEEDS)
-    cli.seed_range(0, a.seeds)
-    cli.int_range("--base-seed", a.base_seed, 0, 2**63 - 1)
+    cli.check_study_options(a)
     errors = []
     for x in cli.name_list("--errors", a.errors):
         try:
@@ -120,18 +110,11 @@ def validate(a):
     if len(set(errors)) != len(errors):
         raise cli.UsageError(f"--errors must not repeat a value, got {a.errors!r}")
     groups = cli.name_list("--groups", a.groups, tuple(params.GROUPS))
-    controllers = cli.name_list("--controllers", a.controllers, CONTROLLERS)
-    cli.number("--loss-threshold", a.loss_threshold, lo=0.0, lo_open=True)
+    controllers = cli.name_list("--controllers", a.controllers, cli.CONTROLLERS)
     cli.number("--inner-gain", a.inner_gain, lo=0.0, hi=40.0, lo_open=True)  # 2 substeps / T (RK4 stability)
     cli.number("--obs-gain", a.obs_gain, lo=0.0, hi=40.0, lo_open=True)  # 2 substeps / T (RK4 stability)
     cli.number("--q-att", a.q_att, lo=0.0)
     cli.number("--q-rate", a.q_rate, lo=0.0)
-    cli.trajectory(a.trajectory)
-    cli.disturbance(a.disturbance)
-    cli.plant(a.plant)
-    cli.dtype(a.dtype)
-    cli.int_range("--qp-iters", a.qp_iters, 1, cli.MAX_QP_ITERS)
-    cli.steps(a.steps)
     cli.int_range("--batch-size", a.batch_size, 1, cli.MAX_BATCH)
     cli.int_range("--cpu-devices", a.cpu_devices, 0, 256)
     cli.count_or_all("--check", a.check)
@@ -150,15 +133,11 @@ def validate(a):
 
 
 def sim_config(a, controller):
-    from auvjax import closedloop, trajectories
-
-    # a run stops once lost (SimConfig.stop_lost_m): its loss and time to loss are the full run's
-    return closedloop.SimConfig(trajectory=trajectories.get(a.trajectory), plant=a.plant, dtype=a.dtype,
-                                stop_lost_m=0.0 if a.mechanism_only or a.timing_only else a.loss_threshold,
-                                n_steps=a.steps, qp=closedloop.MPC_QP._replace(iters=a.qp_iters),
-                                qp_structure=not a.dense_qp,
-                                controller=controller, inner_gain=a.inner_gain, q_att=a.q_att, q_rate=a.q_rate,
-                                obs_gain=a.obs_gain)
+    """(SimConfig, vehicle) of one controller; a run stops once lost (SimConfig.stop_lost_m): its loss and
+    time to loss are the full run's."""
+    return cli.study_config(a, stop_lost_m=0.0 if a.mechanism_only or a.timing_only else a.loss_threshold,
+                            qp_structure=not a.dense_qp, controller=controller, inner_gain=a.inner_gain,
+                            q_att=a.q_att, q_rate=a.q_rate, obs_gain=a.obs_gain)
 
 
 def mechanism(a, controllers):
@@ -168,14 +147,13 @@ def mechanism(a, controllers):
     import pandas as pd
 
     from auvjax import closedloop, disturbances, io, metrics, model, montecarlo, plots
-    from auvjax.params import FALCON
-
-    plant = FALCON._replace(**{n: a.mechanism_scale * getattr(FALCON, n) for n in a.mechanism_names})
+    nominal = sim_config(a, controllers[0])[1]
+    plant = nominal._replace(**{n: a.mechanism_scale * getattr(nominal, n) for n in a.mechanism_names})
     dist = disturbances.parse(a.disturbance)
     runs, rows, residual = {}, [], {}
-    n_err = jax.jit(jax.vmap(lambda s, v: (model.N(FALCON, s, v) - model.N(plant, s, v))[3:]))
+    n_err = jax.jit(jax.vmap(lambda s, v: (model.N(nominal, s, v) - model.N(plant, s, v))[3:]))
     for c in controllers:
-        tr = closedloop.simulate(sim_config(a, c), plant, FALCON, dist, jax.random.key(a.base_seed))
+        tr = closedloop.simulate(sim_config(a, c)[0], plant, nominal, dist, jax.random.key(a.base_seed))
         lost, ttl = montecarlo.loss(tr, a.loss_threshold)
         st = metrics.stats(tr.cte, tr.t)
         residual[c] = np.asarray(n_err(tr.s, tr.v))
@@ -197,7 +175,7 @@ def mechanism(a, controllers):
     first = {c: jax.tree.map(lambda x, k=keep[c]: x[k], r) for c, r in runs.items()}
     dname = "no" if a.disturbance == "none" else a.disturbance
     what = a.mechanism_coefficients.replace(",", " + ").replace("_", " ")
-    plots.attitude_rates(first, f"{a.trajectory}, {a.plant} plant, {what} x{a.mechanism_scale:g}, "
+    plots.attitude_rates(first, f"{cli.tag(a.trajectory)}, {a.plant} plant, {what} x{a.mechanism_scale:g}, "
                                 f"{dname} disturbance", os.path.join(a.out, "lost_seed_attitude.png"),
                          residual={c: residual[c][keep[c]] for c in runs})
     print(pd.DataFrame(rows).round(4).to_string(index=False))
@@ -218,7 +196,8 @@ def time_controllers(a, controllers):
     dist, key = disturbances.parse(a.disturbance), jax.random.key(a.base_seed)
     fns, compile_s = {}, {}
     for c in controllers:
-        cfg = montecarlo.MCConfig(sim=sim_config(a, c), param_error=robustness.PARAM_ERROR)
+        sim, vehicle = sim_config(a, c)
+        cfg = montecarlo.MCConfig(sim=sim, param_error=robustness.PARAM_ERROR, vehicle=vehicle)
         fr = jnp.asarray(robustness.fractions("all", a.timing_error), cfg.sim.dtype)
         t0 = time.perf_counter()
         fns[c] = montecarlo.run_batch.lower(cfg, dist, key, jnp.zeros(1, jnp.int32), fr).compile()
@@ -233,7 +212,7 @@ def time_controllers(a, controllers):
             if r:
                 times[c].append(time.perf_counter() - t0)
     base = np.median(times[controllers[0]])
-    rows = [dict(controller=c, steps=sim_config(a, c).steps, plant_error=a.timing_error,
+    rows = [dict(controller=c, steps=sim_config(a, c)[0].steps, plant_error=a.timing_error,
                  dense_qp=a.dense_qp, seconds_per_seed_median=np.median(t),
                  seconds_per_seed_min=np.min(t), seconds_per_seed_max=np.max(t), repeats=len(t),
                  ratio_to_first=np.median(t) / base, compile_s=compile_s[c], device=str(jax.devices()[0]),
@@ -266,7 +245,6 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
     import pandas as pd
-    import proxsuite
     from tqdm import tqdm
 
     from auvjax import disturbances, io, montecarlo, robustness, runstore
@@ -291,8 +269,9 @@ def main(argv=None):
     per_seed, margin, checks, timing = [], [], [], {}
     idx = 0  # global batch index: the RunStore key
     for c in controllers:
-        sim = sim_config(args, c)
-        cfg = montecarlo.MCConfig(sim=sim, param_error=robustness.PARAM_ERROR, loss_threshold_m=args.loss_threshold)
+        sim, vehicle = sim_config(args, c)
+        cfg = montecarlo.MCConfig(sim=sim, param_error=robustness.PARAM_ERROR, loss_threshold_m=args.loss_threshold,
+                                  vehicle=vehicle)
         first_s, warm_s, warm_n = None, 0.0, 0
         for frac, members in runs.items():
             fr = jnp.asarray(np.asarray(frac), dtype=sim.dtype)
@@ -341,7 +320,7 @@ def main(argv=None):
     checks = pd.DataFrame(checks)
     n_qps = int(checks.n_qps.sum()) if len(checks) else 0
     config = dict(
-        options=options, git_commit=commit, wall_s=wall, timing=timing,
+        options=options, **cli.provenance(commit), vehicle=vehicle._asdict(), wall_s=wall, timing=timing,
         n_runs=len(controllers) * len(runs) * args.seeds,
         interval="Wilson score interval, 95 % (z = 1.959964), of the lost fraction k / n",
         loss=f"cross-track error > {args.loss_threshold} m at any step with t >= 5 s, or state outside the envelope "
@@ -349,10 +328,7 @@ def main(argv=None):
         error_zero="error 0 (nominal plant) is run once per controller and reported for every group",
         groups={g: list(params.GROUPS[g]) for g in groups},
         qp_check=dict(n_qps=n_qps, max_err=float(checks.max_err.max()) if n_qps else None,
-                      n_over_tolerance=int(checks.n_over_tolerance.sum()) if len(checks) else 0, tolerance=tol),
-        versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
-                      proxsuite=getattr(proxsuite, "__version__", "unknown"), pandas=pd.__version__),
-        device=str(jax.devices()[0]))
+                      n_over_tolerance=int(checks.n_over_tolerance.sum()) if len(checks) else 0, tolerance=tol))
     io.write_csv(margin, os.path.join(args.out, "margin.csv"))
     io.write_csv(seeds, os.path.join(args.out, "per_seed.csv"))
     io.write_csv(checks, os.path.join(args.out, "qp_check.csv"))
@@ -360,7 +336,7 @@ def main(argv=None):
     if not args.no_figures:
         from auvjax import plots
 
-        plots.margin(margin, f"{args.trajectory}, {args.disturbance} disturbance, {args.plant} plant, "
+        plots.margin(margin, f"{cli.tag(args.trajectory)}, {args.disturbance} disturbance, {args.plant} plant, "
                              f"{args.seeds} seeds per point", os.path.join(args.out, "margin.png"))
     store.finish()
 

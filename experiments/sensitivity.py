@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 
@@ -44,26 +43,17 @@ DEFAULTS = {  # per subcommand: seeds, params
 
 def _common(p, cmd):
     d = DEFAULTS[cmd]
-    p.add_argument("--seeds", type=int, default=d["seeds"],
-                   help="disturbance seeds, the same at every design point (common random numbers)")
-    p.add_argument("--base-seed", type=int, default=0, help="base PRNG key; seed i uses fold_in(key(base), i)")
+    cli.add_study_options(p, ("seeds", "base_seed"), seeds=d["seeds"],
+                          seeds_help="disturbance seeds, the same at every design point (common random numbers)")
     p.add_argument("--params", default=d["params"],
                    help="comma-separated coefficients and groups (added_mass, linear_damping, quadratic_damping, "
                         "damping, mass, buoyancy, cob, restoring, all); "
                         + ("a group is one parameter scaled together; 'default': the 23 coefficients and the groups "
                            "added_mass, linear_damping, quadratic_damping, all" if cmd == "oat"
                            else "groups expand to one factor per coefficient"))
-    p.add_argument("--trajectory", default="raster", help="raster (eq. 64) or sinusoid (eq. 65)")
-    p.add_argument("--disturbance", default="random",
-                   help="none, random (61), current (62), wave (63), or a sum such as random+current")
-    p.add_argument("--plant", default="dynamic", help="dynamic (eqs 9-13); kinematic is refused (no coefficients)")
-    p.add_argument("--controller", default="paper",
-                   help="paper (Algorithm 1 as published), innerloop, attitude or dob (closedloop.CONTROLLERS)")
-    p.add_argument("--loss-threshold", type=float, default=5.0,
-                   help="m: a seed has lost the path when its cross-track error exceeds this after 5 s")
-    p.add_argument("--dtype", default="float64", help="float64 or float32")
-    p.add_argument("--qp-iters", type=int, default=100, help="ADMM iterations per warm-started QP (static)")
-    p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole trajectory)")
+    cli.add_study_options(p, ("trajectory", "disturbance", "plant", "controller", "vehicle", "loss_threshold", "dtype",
+                              "qp_iters", "steps"),
+                          plant_help="dynamic (eqs 9-13); kinematic is refused (no coefficients)")
     p.add_argument("--batch-size", type=int, default=0,
                    help="closed-loop runs per compiled call (0: " + {
                        "oat": "all points of one parameter x all seeds", "sobol": "32 sample rows x all seeds",
@@ -89,7 +79,7 @@ def build_parser():
     def fmt(prog):
         return f(prog, max_help_position=30)
 
-    top = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+    top = cli.ArgumentParser(config=False, description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                              formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = top.add_subparsers(dest="cmd", required=True, metavar="{oat,sobol,grad}", parser_class=cli.ArgumentParser)
     oat = sub.add_parser("oat", formatter_class=fmt, help="one at a time over a grid of scales",
@@ -123,18 +113,9 @@ def build_parser():
 def validate(p, a):
     """Every check before any work or any file: one line on stderr, exit 2."""
     with cli.usage_errors(p):
-        cli.int_range("--seeds", a.seeds, 1, cli.MAX_SEEDS)
-        cli.seed_range(0, a.seeds)
-        cli.int_range("--base-seed", a.base_seed, 0, 2**31 - 1)
-        cli.trajectory(a.trajectory)
-        cli.disturbance(a.disturbance)
-        cli.plant(a.plant)
+        cli.check_study_options(a)
         if a.plant == "kinematic":
             raise cli.UsageError(KINEMATIC_MSG)
-        cli.dtype(a.dtype)
-        cli.number("--loss-threshold", a.loss_threshold, 0.0, lo_open=True)
-        cli.int_range("--qp-iters", a.qp_iters, 1, cli.MAX_QP_ITERS)
-        cli.steps(a.steps)
         cli.int_range("--batch-size", a.batch_size, 0, cli.MAX_BATCH)
         cli.int_range("--cpu-devices", a.cpu_devices, 0, 256)
         cli.int_range("--vector-width", a.vector_width, 1, cli.MAX_BATCH)
@@ -160,7 +141,7 @@ def validate(p, a):
             cli.number("--fd-step", a.fd_step, 0.0, 0.5, lo_open=True)
             cli.number("--fd-step-coarse", a.fd_step_coarse, 0.0, 0.5)
         cli.check_out(a.out, f"sensitivity {a.cmd}", cli.options(a))
-        from auvjax import closedloop, sensitivity  # JAX: only for the checks that need its tables
+        from auvjax import sensitivity  # JAX: only for the checks that need its tables
 
         try:
             prm = sensitivity.parameters(a.params, expand_groups=a.cmd != "oat")
@@ -168,7 +149,6 @@ def validate(p, a):
             raise cli.UsageError(str(e)) from None
         if a.cmd == "sobol" and len(prm) < 2:
             raise cli.UsageError(f"--params: Sobol indices need at least 2 factors, got {a.params!r}")
-        cli.choice("--controller", a.controller, closedloop.CONTROLLERS)
     return prm
 
 
@@ -199,8 +179,6 @@ def main(argv=None):
     cli.use_cpu_devices(args.cpu_devices)
     commit = cli.git_commit()  # the code this run starts with (HEAD may move while it runs)
 
-    from importlib.metadata import version
-
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -208,15 +186,14 @@ def main(argv=None):
     import pandas as pd
     from tqdm import tqdm
 
-    from auvjax import closedloop, disturbances, io, montecarlo, trajectories
+    from auvjax import disturbances, io, montecarlo
     from auvjax import sensitivity as sens
 
-    sim_kw = dict(trajectory=trajectories.get(args.trajectory), plant=args.plant, dtype=args.dtype,
-                  n_steps=args.steps, qp=closedloop.MPC_QP._replace(iters=args.qp_iters), controller=args.controller)
-    if not getattr(args, "full_runs", True):  # oat, sobol: skip the rest of a lost run (its J is the threshold)
-        sim_kw["stop_lost_m"] = args.loss_threshold
-    cfg = montecarlo.MCConfig(sim=closedloop.SimConfig(**sim_kw), vector_width=args.vector_width,
-                              loss_threshold_m=args.loss_threshold)
+    # oat, sobol: skip the rest of a lost run (its J is the threshold)
+    sim, vehicle = cli.study_config(args, **({} if getattr(args, "full_runs", True) else
+                                             dict(stop_lost_m=args.loss_threshold)))
+    cfg = montecarlo.MCConfig(sim=sim, vector_width=args.vector_width, loss_threshold_m=args.loss_threshold,
+                              vehicle=vehicle)
     threshold = sens.loss_threshold(cfg)
     dist = disturbances.parse(args.disturbance)
     key = jax.random.key(args.base_seed)
@@ -304,12 +281,11 @@ def main(argv=None):
         for name, fn, data in figures:
             getattr(plots, fn)(data, os.path.join(out, name))
 
-    config = dict(options=vars(args), git_commit=commit, wall_s=wall, loss_threshold_m=threshold,
+    config = dict(options=cli.options(args), **cli.provenance(commit), vehicle=vehicle._asdict(), wall_s=wall,
+                  loss_threshold_m=threshold,
                   output="J = mean over seeds of the per-seed mean cross-track error after 5 s, a lost seed "
                          "counted as the loss threshold; sobol and grad normalised: log J",
-                  versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
-                                pandas=pd.__version__, SALib=version("SALib")),
-                  device=str(jax.devices()[0]), **timer.report(), **extra)
+                  **timer.report(), **extra)
     io.write_json(config, os.path.join(out, f"{args.cmd}_config.json"))
     rep = timer.report()
     per = rep["s_per_run_after_first_batch"]

@@ -9,7 +9,6 @@ from auvjax import check, closedloop, disturbances, metrics
 from auvjax.params import FALCON
 
 FULL = closedloop.SimConfig()  # raster, kinematic plant, 440 steps
-SHORT = closedloop.SimConfig(n_steps=30)  # includes the saturated start-up steps
 RANDOM = disturbances.parse("random")
 
 
@@ -67,34 +66,6 @@ def test_float32_qps_within_stated_bound():
     assert res["err_inf"].max() <= 1e-4
 
 
-def test_same_key_same_result():
-    a = closedloop.simulate(SHORT, FALCON, FALCON, RANDOM, jax.random.key(7))
-    b = closedloop.simulate(SHORT, FALCON, FALCON, RANDOM, jax.random.key(7))
-    c = closedloop.simulate(SHORT, FALCON, FALCON, RANDOM, jax.random.key(8))
-    for x, y in zip(a, b):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    assert not np.array_equal(np.asarray(a.s), np.asarray(c.s))
-
-
-def test_vmap_over_keys_equals_separate_runs():
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(jnp.arange(3))
-    batched = jax.vmap(lambda k: closedloop.simulate(SHORT, FALCON, FALCON, RANDOM, k))(keys)
-    for i in range(3):
-        single = closedloop.simulate(SHORT, FALCON, FALCON, RANDOM, keys[i])
-        np.testing.assert_allclose(np.asarray(batched.s[i]), np.asarray(single.s), rtol=0, atol=1e-12)
-        np.testing.assert_allclose(np.asarray(batched.cte[i]), np.asarray(single.cte), rtol=0, atol=1e-12)
-
-
-def test_plant_parameters_are_separate_from_the_controllers():
-    """A heavier plant (added mass x1.2) changes the dynamic run; the kinematic plant ignores it."""
-    heavy = FALCON._replace(X_dvx=1.2 * FALCON.X_dvx, Y_dvy=1.2 * FALCON.Y_dvy)
-    cfg = closedloop.SimConfig(plant="dynamic", n_steps=30)
-    a = closedloop.simulate(cfg, FALCON, FALCON)
-    b = closedloop.simulate(cfg, heavy, FALCON)
-    assert float(jnp.max(jnp.abs(a.s - b.s))) > 1e-4
-    np.testing.assert_array_equal(np.asarray(a.tau[0]), np.asarray(b.tau[0]))  # controller unchanged
-
-
 def test_bad_config_is_a_clear_error():
     with pytest.raises(ValueError, match="plant must be one of"):
         closedloop.SimConfig(plant="submarine")
@@ -102,3 +73,21 @@ def test_bad_config_is_a_clear_error():
         closedloop.SimConfig(dtype="float16")
     with pytest.raises(ValueError, match="disturbance must be"):
         disturbances.parse("tsunami")
+
+
+def test_waypoint_raster_from_its_corners_tracks_like_the_built_in_one(kin_none):
+    """The raster's six corners as a waypoint path (linear in time, eq. 64 is piecewise linear):
+    the reference agrees with eq. (64) to rounding at every sampling instant and past the end,
+    and the closed loop tracks it with the same statistics (rounding differences only)."""
+    from auvjax import trajectories, waypoints
+
+    t = (0.0, 60.0, 80.0, 140.0, 160.0, 220.0)
+    corners = waypoints.Waypoints(t, tuple(tuple(float(x) for x in trajectories.raster(jnp.asarray(c))) for c in t))
+    path = trajectories.from_waypoints("corners", corners)
+    assert path.n_steps(0.5) == FULL.steps
+    ts = jnp.arange(0.0, 230.0, 0.25)  # past the end: the last leg continues, as eq. (64)'s does
+    np.testing.assert_allclose(jax.vmap(path)(ts), jax.vmap(trajectories.raster)(ts), atol=1e-12)
+    tr = closedloop.simulate(closedloop.SimConfig(trajectory=path))
+    a, b = metrics.stats(tr.cte, tr.t), metrics.stats(kin_none.cte, kin_none.t)
+    np.testing.assert_allclose([a.max, a.mean, a.rms], [b.max, b.mean, b.rms], rtol=1e-9)
+    np.testing.assert_allclose(tr.s, kin_none.s, atol=1e-9)

@@ -82,6 +82,14 @@ def test_paper_controller_is_the_core_loop_bit_for_bit(runs):
     np.testing.assert_array_equal(tr.v_prev, tr.v)  # the MPC's v(k-1) is the measured v
 
 
+def test_plant_parameters_are_separate_from_the_controllers(runs):
+    """The heavier plant (added mass and damping x1.05) changes the run; the controller's first force,
+    computed from its own (nominal) model at the same initial state, does not change."""
+    a, b = runs["paper"]["nominal"], runs["paper"]["heavy"]
+    assert float(np.max(np.abs(a.s - b.s))) > 1e-4
+    np.testing.assert_array_equal(a.tau[0], b.tau[0])
+
+
 @pytest.mark.parametrize("controller", CONTROLLERS)
 def test_every_variant_tracks_the_nominal_raster(runs, controller):
     """Nominal plant, no disturbance, 70 s of the raster: not lost, mean error after 5 s <= 0.1 m and
@@ -259,9 +267,10 @@ def test_observer_loop_under_vmap_and_grad():
         return dhat[0]
 
     fs = jnp.asarray([5.0, -10.0, 20.0])
+    one = jax.jit(final_estimate)  # compiled once: eager calls would dispatch every op of every sub-step
     batched = jax.jit(jax.vmap(final_estimate))(fs)
-    np.testing.assert_allclose(batched, [float(final_estimate(f)) for f in fs], rtol=1e-12)
-    g = float(jax.grad(final_estimate)(7.0))
-    fd = (float(final_estimate(7.0 + 1e-3)) - float(final_estimate(7.0 - 1e-3))) / 2e-3
+    np.testing.assert_allclose(batched, [float(one(f)) for f in fs], rtol=1e-12)
+    g = float(jax.jit(jax.grad(final_estimate))(7.0))
+    fd = (float(one(7.0 + 1e-3)) - float(one(7.0 - 1e-3))) / 2e-3
     np.testing.assert_allclose(g, fd, rtol=1e-7)
     np.testing.assert_allclose(g, 1 - np.exp(-L * 4 * T), rtol=1e-5)  # delta_hat = f (1 - exp(-L t))

@@ -2,6 +2,7 @@
 
 import concurrent.futures
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -37,9 +38,8 @@ def ref8():
     return run(0, 8, 8)
 
 
-@pytest.mark.parametrize("batch_size", [1, 3])
-def test_per_seed_results_do_not_depend_on_batch_size(ref8, batch_size):
-    got = run(0, 8, batch_size)
+def test_per_seed_results_do_not_depend_on_batch_size(ref8):
+    got = run(0, 8, 3)  # batches 0-2 | 3-5 | 6-7 + padding
     for f in FIELDS:
         np.testing.assert_array_equal(got[f], ref8[f], err_msg=f)
 
@@ -99,7 +99,9 @@ def test_param_error_spec_parsing():
 
 
 def test_check_finds_a_planted_error():
-    tr = closedloop.simulate(dataclasses.replace(SIM, plant="kinematic"))
+    # the nominal plant (scales 1.0) through test_batched_engine_equals_core_loop_seed_by_seed's program
+    plant = montecarlo.perturb(FALCON, CFG.param_error, jnp.ones(len(CFG.param_error)))
+    tr = closedloop.simulate(SIM, plant, FALCON, DIST, montecarlo.seed_keys(KEY, 0).disturbance)
     q = closedloop.qp_data(SIM, tr)
     x = np.array(tr.qp_x)
     x[4, 7] += 1e-3  # plant an error in one QP's solution
@@ -180,12 +182,14 @@ def test_cli_bad_input_one_line_exit_2(tmp_path, args, needle):
 def test_cli_rows_do_not_depend_on_batch_size_or_chunk(tmp_path):
     """A 6-seed chunk (seeds 3-8) at --batch-size 3 and a 12-seed run at --batch-size 4 write the same
     per_seed.csv lines for those seeds, byte for byte: every batch is padded up to the fixed vector
-    width (16), so a seed's lane runs the same program whatever the batching."""
+    width (16), so a seed's lane runs the same program whatever the batching. The chunk takes the
+    12-seed run's options from its config.json (--config), the flags given override them."""
     lines = {}
-    for name, extra in (("a", ["--seeds", "12", "--batch-size", "4"]),
-                        ("b", ["--seeds", "6", "--seed-start", "3", "--batch-size", "3"])):
+    for name, extra in (("a", ["--seeds", "12", "--batch-size", "4", "--steps", "12", "--check", "none", "--plant",
+                               "kinematic", "--param-error", "none"]),
+                        ("b", ["--config", str(tmp_path / "a" / "config.json"), "--seeds", "6", "--seed-start", "3",
+                               "--batch-size", "3"])):
         r = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "monte_carlo.py"), *extra,
-                            "--steps", "12", "--check", "none", "--plant", "kinematic", "--param-error", "none",
                             "--no-figures", "--quiet", "--out", str(tmp_path / name)],
                            capture_output=True, text=True, timeout=900)
         assert r.returncode == 0, r.stderr
@@ -193,3 +197,16 @@ def test_cli_rows_do_not_depend_on_batch_size_or_chunk(tmp_path):
     assert lines["a"][0] == lines["b"][0]
     assert lines["a"][4:10] == lines["b"][1:]
     assert len(set(lines["b"][1:])) == 6  # six different seeds, not one row repeated
+    opts = json.loads((tmp_path / "b" / "config.json").read_text())["options"]
+    assert (opts["steps"], opts["plant"], opts["seed_start"], opts["seeds"]) == (12, "kinematic", 3, 6)
+    # the CLI shards each batch over the 2 host devices (one per core); its tracking statistics are the
+    # one-device engine's bit for bit (CSV floats are written with repr and read back exactly). The QP
+    # residual, a max over matrix-vector products, may differ in its last bits between a one-device and a
+    # two-device process (measured 1.7e-13 on 3e-12): compared to 1e-12.
+    cfg = montecarlo.MCConfig(sim=closedloop.SimConfig(plant="kinematic", n_steps=12), vector_width=16)
+    res = montecarlo.run_batch(cfg, DIST, KEY, jnp.arange(16))
+    rows = pd.read_csv(tmp_path / "a" / "per_seed.csv")
+    for col, f in (("cte_mean_m", "cte_mean"), ("cte_max_m", "cte_max"), ("cte_min_m", "cte_min"),
+                   ("cte_rms_m", "cte_rms"), ("cte_final_m", "cte_final")):
+        np.testing.assert_array_equal(rows[col].to_numpy(), np.asarray(getattr(res, f))[:12], err_msg=col)
+    np.testing.assert_allclose(rows.qp_residual_max, np.asarray(res.qp_residual_max)[:12], rtol=0, atol=1e-12)

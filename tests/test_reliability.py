@@ -344,10 +344,9 @@ def _mc(args, out, env, **kw):
 def test_kill_and_resume_gives_identical_tables(tmp_path):
     """24 one-seed batches with the ProxSuite check. Uninterrupted run; the same run SIGKILLed as
     soon as its first batch file exists, refused a resume with other options, resumed: per_seed.csv,
-    summary.csv and cte_time.csv are byte-identical. The compiled program is shared through JAX's
-    persistent cache, so only the first run compiles."""
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax_cache"),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    summary.csv and cte_time.csv are byte-identical. The compiled program is shared through the suite's
+    persistent JAX cache (tests/conftest.py) with the other kinematic 12-step CLI runs: one compile."""
+    env = dict(os.environ)
     full, killed = tmp_path / "full", tmp_path / "killed"
     t0 = time.time()
     p = _mc(TINY, full, env)

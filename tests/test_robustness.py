@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from auvjax import closedloop, montecarlo, params, robustness
+from auvjax import cli, closedloop, montecarlo, params, robustness
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "experiments", "robustness.py")
@@ -99,10 +99,10 @@ def test_margin_row_and_fractions():
 
 def test_cli_names_match_the_package():
     sys.path.insert(0, os.path.join(ROOT, "experiments"))
-    import monte_carlo
     import robustness as script
 
-    assert script.CONTROLLERS == closedloop.CONTROLLERS == monte_carlo.CONTROLLERS
+    assert cli.CONTROLLERS == closedloop.CONTROLLERS
+    assert set(cli.VEHICLES) == {f[:-5] for f in os.listdir(params.VEHICLES_DIR) if f.endswith(".toml")}
     assert script.GROUPS == robustness.GROUPS
     assert tuple(float(x) for x in script.ERRORS.split(",")) == robustness.ERRORS
 

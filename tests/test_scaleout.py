@@ -1,6 +1,7 @@
-"""Scale-out: seeds sharded over devices (bit-identical per-seed rows) and a multi-host run of
-monte_carlo.py over jax.distributed (identical output tables). Both in subprocesses: the device
-count must be fixed before JAX starts, and two processes are two hosts."""
+"""Scale-out: a multi-host run of monte_carlo.py over jax.distributed (identical output tables) and a
+wide vmap on two host devices. In subprocesses: the device count must be fixed before JAX starts, and
+two processes are two hosts. (Seeds sharded over devices give the one-device rows bit for bit:
+tests/test_montecarlo.py::test_cli_rows_do_not_depend_on_batch_size_or_chunk.)"""
 
 import os
 import socket
@@ -8,40 +9,14 @@ import subprocess
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# the settings of the other kinematic 12-step CLI tests: one compiled program through the suite's JAX cache
 TINY = ["--seeds", "4", "--steps", "12", "--batch-size", "1", "--check", "2", "--no-figures", "--quiet",
-        "--param-error", "damping=0.05"]
-
-SHARDED = r"""
-import jax, numpy as np, jax.numpy as jnp
-jax.config.update("jax_enable_x64", True)
-from auvjax import closedloop, disturbances, montecarlo
-assert len(jax.local_devices()) == 2
-cfg = montecarlo.MCConfig(sim=closedloop.SimConfig(plant="dynamic", n_steps=12),
-                          param_error=montecarlo.parse_param_error("damping=0.05"))
-dist, key, seeds = disturbances.parse("random"), jax.random.key(0), jnp.arange(4)
-a = montecarlo.run_batch(cfg, dist, key, seeds)
-b = montecarlo.run_batch_sharded(cfg, dist, key, seeds)
-assert len(b.cte_mean.sharding.device_set) == 2
-for f in a._fields:
-    x, y = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
-    if f == "qp_x":  # solution vectors: two compiled programs, same to the last bit or two
-        assert np.allclose(x, y, rtol=0, atol=1e-12), f
-    else:  # everything a per-seed row is made of
-        assert np.array_equal(x, y, equal_nan=True), f
-print("ok")
-"""
-
+        "--plant", "kinematic", "--param-error", "none"]
 
 def _env(**extra):
     env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
     env.update(extra)
     return env
-
-
-def test_sharded_batch_is_bit_identical_to_one_device():
-    r = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True, timeout=600,
-                       env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
-    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
 
 
 def _free_port():
@@ -51,12 +26,11 @@ def _free_port():
 
 
 def test_two_processes_write_what_one_process_writes(tmp_path):
-    """The single-process run first, then the two processes: all three compile the same one-device
-    program, so through JAX's persistent cache only the first compiles."""
+    """The single-process run first, then the two processes; their programs come through the suite's
+    persistent JAX cache (tests/conftest.py) where another test compiled them."""
     script = os.path.join(ROOT, "experiments", "monte_carlo.py")
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
-    env = _env(JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    env = _env()
     single = subprocess.run([sys.executable, script, *TINY, "--out", one], capture_output=True, text=True,
                             timeout=600, env=env)
     assert single.returncode == 0, single.stderr[-2000:]

@@ -51,3 +51,38 @@ def test_bad_vehicle_files_are_refused_naming_key_and_problem(tmp_path, change, 
 def test_missing_file_is_one_line(tmp_path):
     with pytest.raises(params.VehicleFileError, match="no.toml: cannot read"):
         params.load_vehicle(str(tmp_path / "no.toml"))
+
+
+def test_falcon_file_gives_todays_compiled_program():
+    """The engine's static config with Falcon's file equals (and hashes as) the default one: jit reuses one
+    program, whose constants are Table 1's floats, so every row is today's bit for bit."""
+    from auvjax import montecarlo
+
+    p, mpc = params.read_vehicle("falcon")
+    a, b = montecarlo.MCConfig(vehicle=p), montecarlo.MCConfig()
+    assert a == b and hash(a) == hash(b) and mpc is params.PAPER_MPC
+
+
+def test_vehicle_mpc_table_sets_limits_and_weights(tmp_path):
+    text = _falcon_text() + "\n[mpc]\nqu = 0.5\nu_max = [1, 1, 1, 0.1, 0.1, 0.1]\n"
+    p, mpc = params.read_vehicle(_write(tmp_path, text))
+    assert p == FALCON and mpc.qu == 0.5 and mpc.u_max == (1.0, 1.0, 1.0, 0.1, 0.1, 0.1)
+    assert mpc.X_max == params.PAPER_MPC.X_max  # keys left out keep the paper's values
+    blue, blue_mpc = params.read_vehicle("bluerov2_heavy")
+    assert blue.m == 13.5 and blue_mpc.X_max[6:9] == (1.5, 1.5, 1.5)
+
+
+BAD_MPC = [
+    ("[mpc]\nqy = -1\n", "mpc.qy must be a finite number > 0"),
+    ("[mpc]\nu_max = [1, 1]\n", "mpc.u_max must be a list of 6 numbers"),
+    ("[mpc]\nhorizon = 5\n", "unknown key mpc.horizon"),
+    ("[mpc]\nu_max = [1, 1, 1, 1, 1, -1]\n", "mpc: MPCConfig.u_max must be 6 positive numbers"),
+    ("[mpc]\nX_max = [-9, -9, -9, -9, -9, -9, -9, -9, -9, -9, -9, -9]\n", "mpc: MPCConfig.X_min must not exceed X_max"),
+]
+
+
+@pytest.mark.parametrize("table, message", BAD_MPC, ids=[m for _, m in BAD_MPC])
+def test_bad_vehicle_mpc_tables_are_refused(tmp_path, table, message):
+    with pytest.raises(params.VehicleFileError) as e:
+        params.read_vehicle(_write(tmp_path, _falcon_text() + "\n" + table))
+    assert message in str(e.value) and "\n" not in str(e.value)
