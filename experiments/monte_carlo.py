@@ -333,7 +333,10 @@ def main(argv=None):
         plots.mc_histograms(ok, os.path.join(args.out, "cte_hist.png"))
         ref = np.asarray(jax.vmap(traj)(jnp.asarray(nominal.t)))
         plots.paths_3d({f"seed {args.seed_start + i}": {"s": paths_s[i]} for i in range(k_paths)}, ref,
-                       f"{traj.name}, {args.plant} plant, first {k_paths} seeds",
+                       ", ".join([traj.name, f"{args.plant} plant"]
+                                 + ([f"{args.controller} controller"] if args.controller != "paper" else [])
+                                 + ([cli.tag(args.vehicle)] if args.vehicle != "falcon" else [])
+                                 + [f"first {k_paths} seeds"]),
                        os.path.join(args.out, "paths_3d.png"))
     store.finish()
 
