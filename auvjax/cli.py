@@ -37,8 +37,11 @@ the option's name):
   coefficient or group, malformed item, fraction outside [0, 1)
 - ``count_or_all(option, value) -> "all" | "none" | int``: e.g. ``--check``
 - ``seed_range(seed_start, seeds)``: seed indices must fit the 32-bit ``fold_in`` data
-- ``vector_width(width, batch_size) -> int``: --vector-width 0 resolved (the largest of 16, 8, 4, 2,
-  1 dividing the batch)
+- ``vector_width(width) -> int``: --vector-width 0 resolved (16, every batch padded up to a multiple)
+- ``add_study_options(parser, names, **defaults)``, ``check_study_options(args)``, ``study_config(args)``:
+  the options the experiments share (``STUDY_OPTIONS``: seeds, base seed, trajectory or waypoint file,
+  disturbance, plant, controller, vehicle file, loss threshold, dtype, QP iterations, steps), declared,
+  checked and turned into ``(SimConfig, VehicleParams)`` in one place; ``ArgumentParser`` reads ``--config``
 - ``options(args, exclude=OUTPUT_ONLY) -> dict``: the options that define a run (everything but
   where and how outputs are shown: --out, --quiet, --overwrite, --resume, --no-figures,
   --save-traces, and the process layout --coordinator, --num-processes, --process-id, --cpu-devices);
@@ -157,6 +160,9 @@ class ArgumentParser(argparse.ArgumentParser):
                     value = act.type(value) if isinstance(value, str) else value
                 except (TypeError, ValueError):
                     self.error(f"--config {path!r}: {flag}: invalid value {value!r}")
+            if act.choices is not None and value not in act.choices:
+                self.error(f"--config {path!r}: {flag} must be one of {', '.join(map(str, act.choices))}, "
+                           f"got {value!r}")
             out[dest] = value
         return out
 
@@ -300,12 +306,11 @@ def tag(value: str) -> str:
 VECTOR_WIDTH = 16  # --vector-width 0
 
 
-def vector_width(width: int, batch_size: int) -> int:
+def vector_width(width: int) -> int:
     """--vector-width 0: 16 seeds per vmap, whatever the batch size (a batch is padded up to a
     multiple of the width), so that a seed's row is bit-identical for every batch size and
     --seed-start chunk. Several seeds per vmap share each dispatched op, and 16 is where wider stops
     paying (the early-exit loops of a vmap wait for its slowest lane; docs/performance.md)."""
-    del batch_size  # the batch is rounded up to the width instead
     return width or VECTOR_WIDTH
 
 

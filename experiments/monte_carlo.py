@@ -214,7 +214,7 @@ def main(argv=None):
     from auvjax import closedloop, disturbances, io, montecarlo, runstore
     sim, vehicle = cli.study_config(args)
     traj, dist = sim.trajectory, disturbances.parse(args.disturbance)
-    width = cli.vector_width(args.vector_width, args.batch_size)
+    width = cli.vector_width(args.vector_width)
     cfg = montecarlo.MCConfig(sim=sim, param_error=perr, vector_width=width,
                               loss_threshold_m=args.loss_threshold, vehicle=vehicle)
     base_key = jax.random.key(args.base_seed)

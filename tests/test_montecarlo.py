@@ -61,8 +61,8 @@ def test_vmapped_seeds_do_not_depend_on_their_neighbours(ref8):
 
 
 def test_auto_vector_width_is_16_for_every_batch_size():
-    assert [cli.vector_width(0, b) for b in (64, 24, 12, 6, 3, 1)] == [16] * 6
-    assert cli.vector_width(5, 10) == 5  # an explicit width is kept
+    assert cli.vector_width(0) == 16  # every batch size: the batch is padded up to a multiple of it
+    assert cli.vector_width(5) == 5  # an explicit width is kept
 
 
 def test_seed_start_chunks_give_the_same_rows(ref8):

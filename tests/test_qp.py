@@ -202,7 +202,7 @@ def test_gradient_through_solver_matches_finite_differences(batch):
     fd = np.array([(loss(q.f.at[i].add(h)) - loss(q.f.at[i].add(-h))) / (2 * h) for i in range(4)])
     # central differences: O(h^2) truncation (zero here, piecewise linear), 1e-16/h roundoff
     np.testing.assert_allclose(np.asarray(g[:4]), fd, atol=1e-6)
-    g_fwd = jax.jacfwd(lambda f: jnp.sum(qp.solve(q._replace(f=f), SETTINGS).x))(q.f)  # early exit
+    g_fwd = jax.jit(jax.jacfwd(lambda f: jnp.sum(qp.solve(q._replace(f=f), SETTINGS).x)))(q.f)  # early exit
     np.testing.assert_allclose(np.asarray(g_fwd[:4]), fd, atol=1e-6)
 
 

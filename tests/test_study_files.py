@@ -124,3 +124,15 @@ def test_every_experiment_refuses_bad_files_one_line_exit_2(tmp_path, script, op
     if option == "--vehicle":
         assert "missing key rigid_body.Iz" in line
     assert not out.exists()
+
+
+def test_study_file_values_are_checked_against_an_options_choices(tmp_path, capsys):
+    sys.path.insert(0, os.path.join(ROOT, "experiments"))
+    import reproduce_paper
+
+    study = tmp_path / "study.toml"
+    study.write_text('check = "some"\n')
+    with pytest.raises(SystemExit) as e:
+        reproduce_paper.parse_args(["--config", str(study), "--out", str(tmp_path / "never")])
+    assert e.value.code == 2 and "--check must be one of all, none, got 'some'" in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()
