@@ -432,9 +432,8 @@ def main(argv=None):
     if args.worker:
         print(json.dumps(run_config(json.loads(args.worker))))
         return 0
-    import numpy as np
+    commit = cli.git_commit()  # the code this run starts with
     import pandas as pd
-    import proxsuite
 
     from auvjax import io, plots
 
@@ -497,10 +496,8 @@ def main(argv=None):
         extras["roofline"] = roofline(args.roofline_width, args.dtype_list, steps, args.qp_iters)
 
     df = pd.DataFrame(rows, columns=list(COLUMNS))
-    extras.update(options={k: v for k, v in vars(args).items() if k != "worker"},
-                  versions=dict(python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
-                                proxsuite=getattr(proxsuite, "__version__", "unknown"), pandas=pd.__version__),
-                  device=str(jax.devices()[0]), cpu_count=os.cpu_count(), platform=platform.platform(),
+    extras.update(options={k: v for k, v in vars(args).items() if k != "worker"}, **cli.provenance(commit),
+                  cpu_count=os.cpu_count(), platform=platform.platform(),
                   total_wall_s=time.perf_counter() - t_start, flops_per_admm_iteration=FLOPS_ITER)
     io.write_csv(df, os.path.join(args.out, "benchmark.csv"))
     io.write_json(extras, os.path.join(args.out, "benchmark.json"))
