@@ -58,9 +58,9 @@ def _common(p, cmd):
                    help="closed-loop runs per compiled call (0: " + {
                        "oat": "all points of one parameter x all seeds", "sobol": "32 sample rows x all seeds",
                        "grad": "2 runs per coefficient, the number of finite-difference points"}[cmd] + ")")
-    p.add_argument("--vector-width", type=int, default=1,
-                   help="runs vmapped together inside a batch (must divide the batch; a vmap waits for its slowest "
-                        "lane, docs/performance.md)")
+    p.add_argument("--vector-width", type=int, default=cli.VECTOR_WIDTH,
+                   help="runs vmapped together inside a batch (must divide --batch-size when given; the default "
+                        "batch is padded to a multiple; docs/performance.md)")
     if cmd != "grad":
         p.add_argument("--full-runs", action="store_true",
                        help="simulate a run to its end after it lost the path (default: skip the rest once "

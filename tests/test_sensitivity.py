@@ -27,7 +27,7 @@ DIST = disturbances.parse("random")
 KEY = jax.random.key(0)
 BATCH = 10
 FD_COEFFS = ("X_dvx", "Y_vy", "X_vxvx", "m", "b")  # Table 1 order, as parameters() returns them
-TINY = ["--steps", str(STEPS), "--batch-size", str(BATCH), "--quiet"]
+TINY = ["--steps", str(STEPS), "--batch-size", str(BATCH), "--vector-width", "1", "--quiet"]  # CFG's width
 
 
 def test_ad_gradient_matches_central_differences():
