@@ -23,6 +23,8 @@ from typing import NamedTuple
 import numpy as np
 import proxsuite
 
+# the studies' tolerance on |x_jax - x_proxsuite|_inf per dtype (docs/solver.md)
+TOLERANCE = {"float64": 1e-6, "float32": 1e-4}
 BIG = 1e20  # ProxSuite's stand-in for an infinite bound
 
 

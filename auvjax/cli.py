@@ -35,7 +35,7 @@ the option's name):
 - ``disturbance(spec, option="--disturbance") -> str``: 'none' or a '+'-sum of random, current, wave
 - ``param_error(spec, option="--param-error") -> tuple[(coefficient, fraction), ...]``: unknown
   coefficient or group, malformed item, fraction outside [0, 1)
-- ``count_or_all(option, value) -> "all" | "none" | int``: e.g. ``--check``
+- ``count_or_all(option, value) -> "all" | "none" | int``: e.g. ``--check``; ``checked_seeds(check, seeds)``
 - ``seed_range(seed_start, seeds)``: seed indices must fit the 32-bit ``fold_in`` data
 - ``vector_width(width) -> int``: --vector-width 0 resolved (16, every batch padded up to a multiple)
 - ``add_study_options(parser, names, **defaults)``, ``check_study_options(args)``, ``study_config(args)``:
@@ -442,6 +442,11 @@ def count_or_all(option: str, value: str) -> str | int:
     if k < 0:
         raise UsageError(f"{option} must be 'all', 'none' or a non-negative number of seeds, got {value!r}")
     return k
+
+
+def checked_seeds(check: str, n_seeds: int) -> int:
+    """How many first seeds a --check value ('all', 'none' or K, already validated) has ProxSuite check."""
+    return n_seeds if check == "all" else 0 if check == "none" else min(int(check), n_seeds)
 
 
 def seed_range(seed_start: int, seeds: int) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
+import time
 from typing import NamedTuple
 
 import jax
@@ -292,3 +293,178 @@ def run_seed_scaled(cfg: MCConfig, dist: DisturbanceParams, base_key, seed, name
     plant = perturb(jax.tree.map(jnp.asarray, cfg.vehicle), tuple((n, 0.0) for n in names), scales)
     tr = closedloop.simulate_traced(cfg.sim, plant, cfg.vehicle, dist, seed_keys(base_key, seed).disturbance)
     return reduce_trace(cfg, scales, tr)
+
+
+# --- the Monte Carlo study: batches of seeds through the run store, and its tables -------------------------------
+
+# SeedResult fields that are per-step series: reduced (cte_bins) or checked (the rest), not saved
+SERIES = ("cte_bins", "s", "v", "qp_x", "qp_relaxed")
+CHECK_DIGITS = 12  # ProxSuite check errors are kept to 1e-12 (the reference is solved to eps_abs 1e-12)
+SUMMARY_METRICS = ("cte_mean_m", "cte_max_m", "cte_min_m", "cte_rms_m", "cte_final_m", "qp_residual_max",
+                   "qp_check_max_err", "state_limit_relaxed_steps", "qp_not_converged_steps")
+
+
+class Study(NamedTuple):
+    """A Monte Carlo study's batches and how they were obtained (``run_study``)."""
+
+    batches: list  # ``batch_arrays`` of every batch, in seed order (with the ProxSuite check)
+    batch_size: int  # seeds per compiled call (padded)
+    first_batch_s: float | None  # wall time of the first batch computed here, compile included
+    n_loaded: int  # batches loaded from an earlier run instead of computed
+    paths_s: np.ndarray | None  # (k_paths, steps + 1, 6) poses of the first seeds, when computed here
+
+
+def study_batch_size(n_seeds: int, batch_size: int, vector_width: int, n_devices: int) -> int:
+    """Seeds per compiled call: ``batch_size``, but no more than the run needs, rounded up to a
+    multiple of the devices x the vector width (one shape, one compile)."""
+    size = min(batch_size, -(-n_seeds // vector_width) * vector_width)
+    unit = n_devices * vector_width
+    return -(-size // unit) * unit
+
+
+def run_study(cfg: MCConfig, dist: DisturbanceParams, base_key, seed_start: int, n_seeds: int, batch_size: int,
+              n_check: int, store, saved=(), k_paths: int = 3, process_id: int = 0, num_processes: int = 1,
+              progress=None) -> Study:
+    """Seeds ``seed_start`` .. ``seed_start + n_seeds - 1`` through ``run_batch_sharded`` in batches,
+    each loaded from ``store`` (keys in ``saved``) or computed, the QPs of its first ``n_check`` seeds
+    (diverged ones excepted) checked against ProxSuite (``check_runs``), and saved
+    (``study.run_batches``).
+
+    Args:
+        cfg, dist, base_key: the engine's settings, disturbance model and base key.
+        seed_start, n_seeds: the seeds of this run (a chunk of a larger study gives its rows unchanged).
+        batch_size: requested seeds per call (``study_batch_size`` shapes it).
+        n_check: the first n_check seeds of the run are checked by ProxSuite.
+        store, saved: the run store and the keys (first seeds) it holds from an interrupted run.
+        k_paths: poses of this many first seeds are kept for the 3-D figure.
+        process_id, num_processes: with ``jax.distributed``, each process runs every
+            num_processes-th batch; the batches are then gathered on every process.
+        progress: called with each batch's number of real seeds.
+
+    Returns:
+        ``Study``.
+    """
+    from auvjax import study
+
+    n_bins = HIST_EDGES.size - 1
+    steps = cfg.sim.steps
+    size = study_batch_size(n_seeds, batch_size, cfg.vector_width, len(jax.local_devices()))
+    share = [study.Batch(int(seeds[0]), seeds, n) for i, (seeds, n) in enumerate(batches(seed_start, n_seeds, size))
+             if i % num_processes == process_id]
+    first, paths = [], []
+
+    def compute(bt):
+        tb = time.time()
+        res = jax.tree.map(np.asarray, run_batch_sharded(cfg, dist, base_key, jnp.asarray(bt.seeds)))
+        first.append(time.time() - tb)
+        b = batch_arrays(res, bt.seeds, bt.n, steps, n_bins)
+        if bt.key == seed_start and bt.n >= k_paths:
+            paths.append(res.s[:k_paths].copy())
+        idx = [i for i in range(bt.n) if bt.seeds[i] - seed_start < n_check and not b["diverged"][i]]
+
+        def check_batch():
+            err = check_runs(cfg.sim, res, idx)
+            b["check_seed"] = b["seed"][np.asarray(idx, dtype=np.int64)]
+            # to 1e-12, the reference's own accuracy (eps_abs): ProxSuite's last bits depend on its
+            # memory layout, which differs between processes; a resumed run must give the same tables
+            b["check_err"] = np.round(err, CHECK_DIGITS)
+
+        return b, (check_batch if idx else None)
+
+    done, n_loaded = study.run_batches(
+        share, compute, store, saved, progress=progress,
+        valid=lambda b: b["hist"].shape == (steps, n_bins) and "lost" in b)  # older files lack the loss fields
+    if num_processes > 1:
+        from auvjax import runstore
+
+        done = runstore.gather(done)  # every process's batches, on every process
+    return Study([done[lo] for lo in sorted(done)], size, first[0] if first else None, n_loaded,
+                 paths[0] if paths else None)
+
+
+def batch_arrays(res: SeedResult, seeds, n: int, steps: int, n_bins: int) -> dict:
+    """What the tables need from one computed batch (rows [:n] are real seeds): every per-seed
+    field of ``SeedResult``, the seeds, and the per-step histogram of the seeds that did not diverge."""
+    b = {f: np.asarray(getattr(res, f))[:n] for f in res._fields if f not in SERIES}
+    b["seed"] = np.asarray(seeds[:n], dtype=np.int64)
+    hist = np.zeros((steps, n_bins), dtype=np.int64)
+    for i in range(n):
+        if not b["diverged"][i]:
+            np.add.at(hist, (np.arange(steps), res.cte_bins[i]), 1)
+    b["hist"] = hist
+    b["check_seed"] = np.zeros(0, dtype=np.int64)  # filled by the ProxSuite check
+    b["check_err"] = np.zeros((0, steps))
+    return b
+
+
+def seed_table(batches, names):
+    """per_seed.csv: one row per seed; a diverged seed keeps its inputs and QP counts, its metrics stay empty."""
+    import pandas as pd
+
+    nan = float("nan")
+    rows = []
+    for b in batches:
+        err_max = {int(s): float(e.max()) for s, e in zip(b["check_seed"], b["check_err"])}
+        for i, seed in enumerate(b["seed"].tolist()):
+            div = bool(b["diverged"][i])
+            row = {"seed": seed}
+            row.update({f"scale_{nm}": float(b["scales"][i, j]) for j, nm in enumerate(names)})
+            for col, key in (("cte_mean_m", "cte_mean"), ("cte_max_m", "cte_max"), ("cte_min_m", "cte_min"),
+                             ("cte_rms_m", "cte_rms"), ("cte_final_m", "cte_final"),
+                             ("qp_residual_max", "qp_residual_max")):
+                row[col] = nan if div else float(b[key][i])
+            row["qp_check_max_err"] = err_max.get(seed, nan)
+            row["state_limit_relaxed_steps"] = int(b["relaxed_steps"][i])
+            row["qp_not_converged_steps"] = int(b["not_converged_steps"][i])
+            row["diverged"] = div
+            row["lost"] = bool(b["lost"][i])
+            row["time_to_loss_s"] = float(b["time_to_loss"][i])  # NaN (empty) when never lost
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def summary_table(per_seed):
+    """summary.csv: each metric over the seeds that kept the path (lost seeds, diverged ones included,
+    are excluded and counted beside every statistic: n_lost, lost_fraction of all seeds); the rows
+    'lost' and 'diverged' count them (n = all seeds, mean = the fraction)."""
+    import pandas as pd
+
+    ok = per_seed[~per_seed.lost]
+    n_lost, n_all = int(per_seed.lost.sum()), len(per_seed)
+    rows = [_describe(m, ok[m].dropna().to_numpy(dtype=float)) for m in SUMMARY_METRICS]
+    rows.append(_describe("lost", per_seed.lost.to_numpy(dtype=float)))
+    rows.append(_describe("diverged", per_seed.diverged.to_numpy(dtype=float)))
+    for r in rows:
+        r.update(n_lost=n_lost, lost_fraction=n_lost / n_all if n_all else float("nan"))
+    cols = ["metric", "n", "mean", "std", "min", "p05", "p50", "p95", "max", "ci95_low", "ci95_high", "n_lost",
+            "lost_fraction"]
+    return pd.DataFrame(rows, columns=cols)
+
+
+def _describe(name, x):
+    if x.size == 0:
+        return {"metric": name, "n": 0}
+    lo, hi = ci95_mean(x)
+    return dict(metric=name, n=x.size, mean=x.mean(), std=x.std(ddof=1) if x.size > 1 else float("nan"),
+                min=x.min(), p05=np.quantile(x, 0.05), p50=np.quantile(x, 0.5), p95=np.quantile(x, 0.95),
+                max=x.max(), ci95_low=lo, ci95_high=hi)
+
+
+def check_summary(batches, tol: float) -> dict:
+    """The ProxSuite check over a study's batches: QPs and seeds checked, max and p99 error, count over ``tol``."""
+    errs = np.concatenate([np.zeros(0)] + [b["check_err"].reshape(-1) for b in batches])
+    return dict(n_qps_checked=int(errs.size), n_seeds_checked=int(sum(b["check_seed"].size for b in batches)),
+                tolerance=tol, max_err=float(errs.max()) if errs.size else None,
+                p99_err=float(np.quantile(errs, 0.99)) if errs.size else None,
+                n_over_tolerance=int((errs > tol).sum()))
+
+
+def cte_time_table(batches, T: float):
+    """cte_time.csv: the 5/50/95 % quantiles of the cross-track error at each step over the seeds that
+    did not diverge (from the per-step histograms)."""
+    import pandas as pd
+
+    hist = np.sum([b["hist"] for b in batches], axis=0)
+    q = hist_quantiles(hist, (0.05, 0.5, 0.95))
+    return pd.DataFrame({"t_s": np.arange(hist.shape[0]) * T, "cte_p05_m": q[:, 0], "cte_p50_m": q[:, 1],
+                         "cte_p95_m": q[:, 2]})

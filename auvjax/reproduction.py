@@ -144,3 +144,44 @@ def percentile_table(per_seed: dict, n_seeds: int):
                  n_seeds=n_seeds)
             for traj, values in per_seed.items() for i, m in enumerate(METRICS)]
     return pd.DataFrame(rows)
+
+
+TRAJECTORIES = ("raster", "sinusoid")  # Table 2, Table 3
+WINDOWS = {"t>5": True, "t>=5": False}  # the windows compared: metrics.stats(strict=...)
+
+
+def run_tables(readings, plants, seed: int = 0, steps=None, controller: str = "paper", vehicle: str = "falcon",
+               check: bool = True, on_traces=None, progress=None):
+    """Tables 2-3: every trajectory x disturbance x plant under each reading of the bounds.
+
+    Args:
+        readings: names of ``READINGS`` (the first is the default reading: the float32 runs use it).
+        plants: "kinematic" and/or "dynamic".
+        seed, steps, controller, vehicle: as for ``run_table``.
+        check: every QP solved again by ProxSuite (float64 runs, and the raster in float32).
+        on_traces: called as on_traces(cfg, traces, traj, plant, reading) after each float64 run (figures).
+        progress: wraps the list of runs (e.g. tqdm).
+
+    Returns:
+        (table rows under t > 5 s, rows under both ``WINDOWS`` with the time of each maximum, check rows).
+    """
+    from auvjax import check as reference
+
+    jobs = [(t, p, r, "float64") for r in readings for t in TRAJECTORIES for p in plants]
+    if check:
+        jobs += [("raster", p, readings[0], "float32") for p in plants]
+    rows, by_window, checks = [], [], []
+    for traj, plant, reading, dtype in (progress or list)(jobs):
+        cfg, traces = run_table(traj, plant, reading, dtype, seed, steps, controller, vehicle)
+        if dtype == "float64":
+            for d, tr in traces.items():
+                for window, strict in WINDOWS.items():
+                    r = table_row(traj, d, plant, reading, tr, strict)
+                    by_window.append(dict(r, window=window))
+                    if strict:
+                        rows.append({k: v for k, v in r.items() if k != "t_max_s"})
+            if on_traces is not None:
+                on_traces(cfg, traces, traj, plant, reading)
+        if check:
+            checks += check_rows(cfg, traces, traj, plant, reading, dtype, reference.TOLERANCE[dtype])
+    return rows, by_window, checks

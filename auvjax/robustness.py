@@ -11,6 +11,8 @@ other coefficients are multiplied by exactly 1). Seed i draws the same U at ever
 from __future__ import annotations
 
 import math
+import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -63,3 +65,98 @@ def margin_row(controller: str, group: str, error: float, lost, time_to_loss, ct
 
 MARGIN_COLUMNS = ("controller", "group", "error", "n_seeds", "lost_fraction", "lost_ci95_low", "lost_ci95_high",
                   "time_to_loss_median_s", "cte_mean_median_m")
+
+
+PER_SEED = ("seed", "lost", "time_to_loss", "cte_mean", "cte_max", "relaxed_steps", "not_converged_steps",
+            "diverged")
+SEED_COLUMNS = ("controller", "group", "error", "seed", "lost", "time_to_loss_s", "cte_mean_m", "cte_max_m",
+                "state_limit_relaxed_steps", "qp_not_converged_steps", "diverged")
+
+
+class Margin(NamedTuple):
+    """A margin study's tables (``run_margin``)."""
+
+    margin: object  # margin.csv (pandas DataFrame, MARGIN_COLUMNS)
+    per_seed: object  # per_seed.csv (SEED_COLUMNS)
+    qp_check: object  # qp_check.csv: one row per (controller, group, error)
+    timing: dict  # controller -> first_batch_s_incl_compile, seconds_per_seed, seeds_timed
+    n_runs: int  # closed-loop runs (error 0 once per controller)
+
+
+def run_margin(configs: dict, groups, errors, dist, base_key, n_seeds: int, batch_size: int, n_check: int,
+               tol: float, store, saved=(), progress=None) -> Margin:
+    """Every (controller, group, error) point of the margin study through the Monte Carlo engine.
+
+    Args:
+        configs: controller name -> its ``montecarlo.MCConfig`` (param_error ``PARAM_ERROR``).
+        groups, errors: the coefficient groups and error sizes (error 0 is one run per controller).
+        dist, base_key: the disturbance model and base key; seed i draws the same U at every point.
+        n_seeds, batch_size: seeds per point, seeds per compiled call.
+        n_check: the QPs of seeds 0 .. n_check - 1 that kept the path are checked against ProxSuite.
+        tol: the check's tolerance (qp_check.csv counts the QPs above it).
+        store, saved: the run store and the batch keys it holds from an interrupted run of the same options.
+        progress: called with each batch's number of real seeds.
+
+    Returns:
+        ``Margin``.
+    """
+    import jax
+    import jax.numpy as jnp
+    import pandas as pd
+
+    from auvjax import montecarlo, study
+
+    points = {}  # unique runs per controller: error 0 is the same nominal plant for every group
+    for g in groups:
+        for e in errors:
+            points.setdefault(tuple(fractions(g, e)), []).append((g, e))
+    seed_batches = list(montecarlo.batches(0, n_seeds, min(batch_size, n_seeds)))
+    margin, per_seed, checks, timing = [], [], [], {}
+    key = 0  # global batch index: the RunStore key
+    for c, cfg in configs.items():
+        plan, frac_of = [], {}
+        for frac in points:
+            for seeds, n in seed_batches:
+                plan.append(study.Batch(key, seeds, n))
+                frac_of[key], key = frac, key + 1
+        walls = []
+
+        def compute(bt, cfg=cfg, frac_of=frac_of, walls=walls):
+            tb = time.time()
+            fr = jnp.asarray(np.asarray(frac_of[bt.key]), dtype=cfg.sim.dtype)
+            n_dev = montecarlo.devices_for(len(bt.seeds), cfg.vector_width)
+            res = jax.tree.map(np.asarray, montecarlo.run_batch_sharded(cfg, dist, base_key, jnp.asarray(bt.seeds),
+                                                                        n_dev, fr))
+            walls.append((time.time() - tb, bt.n))
+            b = {k: np.asarray(getattr(res, k))[:bt.n] for k in PER_SEED if k != "seed"}
+            b["seed"] = np.asarray(bt.seeds[:bt.n], dtype=np.int64)
+            todo = [i for i in range(bt.n) if bt.seeds[i] < n_check and not b["lost"][i]]
+            b["check_err"] = np.zeros(0)
+            if not todo:
+                return b, None
+            return b, lambda: b.update(check_err=montecarlo.check_runs(cfg.sim, res, todo).reshape(-1))
+
+        done, _ = study.run_batches(plan, compute, store, saved, progress=progress)
+        for frac, members in points.items():
+            parts = [done[bt.key] for bt in plan if frac_of[bt.key] == frac]
+            cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            errs = cat.pop("check_err")
+            for g, e in members:
+                margin.append(margin_row(c, g, e, cat["lost"], cat["time_to_loss"], cat["cte_mean"]))
+                checks.append(dict(controller=c, group=g, error=e, n_qps=errs.size,
+                                   max_err=float(errs.max()) if errs.size else float("nan"),
+                                   n_over_tolerance=int((errs > tol).sum()), tolerance=tol))
+                per_seed.append(pd.DataFrame(dict(controller=c, group=g, error=e, **cat)))
+        warm = walls[1:]
+        timing[c] = dict(first_batch_s_incl_compile=walls[0][0] if walls else None,
+                         seconds_per_seed=sum(w for w, _ in warm) / sum(n for _, n in warm) if warm else None,
+                         seeds_timed=sum(n for _, n in warm))
+
+    rank = {**{c: i for i, c in enumerate(configs)}, **{g: i for i, g in enumerate(groups)}}
+    margin = pd.DataFrame(sorted(margin, key=lambda r: (rank[r["controller"]], rank[r["group"]], r["error"])),
+                          columns=list(MARGIN_COLUMNS))
+    seeds = pd.concat(per_seed, ignore_index=True).rename(columns={
+        "time_to_loss": "time_to_loss_s", "cte_mean": "cte_mean_m", "cte_max": "cte_max_m",
+        "relaxed_steps": "state_limit_relaxed_steps", "not_converged_steps": "qp_not_converged_steps"})
+    return Margin(margin, seeds[list(SEED_COLUMNS)], pd.DataFrame(checks), timing,
+                  len(configs) * len(points) * n_seeds)

@@ -25,6 +25,7 @@ The designs and their results: docs/sensitivity.md.
 from __future__ import annotations
 
 import functools
+import time
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -500,3 +501,156 @@ def gradient_table(coeffs, J: float, g_ad, g_fd) -> pd.DataFrame:
     rel = np.abs(g_ad - g_fd) / np.maximum(np.abs(g_fd), 1e-6 * abs(J))
     return pd.DataFrame({"parameter": list(coeffs), "grad_ad": g_ad, "grad_fd": g_fd, "rel_err": rel,
                          "dlogJ_dlogp_ad": g_ad / J, "dlogJ_dlogp_fd": g_fd / J})[GRADIENT_COLUMNS]
+
+
+# --- the three designs as studies: what experiments/sensitivity.py runs and writes ---------------------------
+
+class Timer:
+    """Progress and pace of a design's compiled batches: the first (with compile) timed apart from the rest.
+    Called with each batch's run count; ``bar`` (a tqdm bar or None) is advanced."""
+
+    def __init__(self, bar=None):
+        self.bar, self.t0, self.first_s, self.first_runs, self.runs, self.last = bar, time.time(), None, 0, 0, None
+
+    def restart(self):
+        """Time the batches from now (work before them, e.g. the AD gradient, is not a batch)."""
+        self.t0 = time.time()
+
+    def __call__(self, n):
+        now = time.time()
+        if self.first_s is None:
+            self.first_s, self.first_runs = now - self.t0, n
+        self.runs += n
+        self.last = now
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def report(self) -> dict:
+        rest = self.runs - self.first_runs
+        per = (self.last - self.t0 - self.first_s) / rest if rest > 0 else None
+        return dict(runs=self.runs, first_batch_s_incl_compile=self.first_s, s_per_run_after_first_batch=per)
+
+
+class Design(NamedTuple):
+    """A finished design (``run_oat``, ``run_sobol``, ``run_grad``)."""
+
+    tables: dict  # file name -> DataFrame
+    figures: list  # (file name, ``plots`` function name, its table)
+    extra: dict  # the design's entries of <design>_config.json
+    lost_fraction: float  # of all the design's runs (grad: of the nominal seeds)
+    text: str  # the table to print
+
+
+def batch_for(runs: int, batch_size: int, vector_width: int) -> int:
+    """Runs per compiled call: ``batch_size``, or (0) ``runs`` rounded up to a multiple of the vector width."""
+    return batch_size or -(-runs // vector_width) * vector_width
+
+
+def run_oat(cfg: montecarlo.MCConfig, dist, base_key, seeds, params, half_range: float, points: int,
+            batch_size: int = 0, timer: Timer | None = None) -> Design:
+    """One parameter at a time: every grid scale x every seed.
+
+    Args:
+        cfg, dist, base_key, seeds: as for ``evaluate``.
+        params: ``parameters(spec, expand_groups=False)``: coefficients and groups (a group scaled together).
+        half_range, points: the grid 1 -+ half_range in ``points`` (odd) scales (``oat_grid``).
+        batch_size: runs per compiled call (0: all points of one parameter x all seeds).
+        timer: progress.
+
+    Returns:
+        ``Design`` with oat.csv and oat_tornado.csv.
+    """
+    threshold = loss_threshold(cfg)
+    grid = oat_grid(half_range, points)
+    design = oat_design(params, grid)
+    r = evaluate(cfg, dist, base_key, seeds, design, batch_for(points * len(seeds), batch_size, cfg.vector_width),
+                 timer)
+    table = oat_table(params, grid, r, threshold)
+    tor = tornado_table(table)
+    lost = float(np.mean(r.lost))
+    extra = dict(grid=grid.tolist(), parameters={k: list(v) for k, v in params},
+                 n_runs=int(design.shape[0] * len(seeds)), top5=tor.parameter.head(5).tolist(),
+                 lost_fraction_overall=lost)
+    return Design({"oat.csv": table, "oat_tornado.csv": tor},
+                  [("oat_curves.png", "oat_curves", table), ("oat_tornado.png", "tornado", tor)],
+                  extra, lost, tor.head(10).to_string(index=False))
+
+
+def run_sobol(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, bound: float, n_base: int,
+              sample_seed: int = 0, resamples: int = 1000, batch_size: int = 0,
+              timer: Timer | None = None) -> Design:
+    """First-order and total Sobol indices of log J and of the lost fraction (SALib, Saltelli sampling).
+
+    Args:
+        cfg, dist, base_key, seeds: as for ``evaluate``.
+        names: the factors (coefficients of ``COEFFS``), each scaled uniformly in 1 -+ bound.
+        bound: the half-width of every factor's range.
+        n_base: SALib's base sample size (a power of 2): n_base (D + 2) sample rows.
+        sample_seed: seed of the scrambling and of the bootstrap.
+        resamples: bootstrap resamples for the 95 % intervals.
+        batch_size: runs per compiled call (0: 32 sample rows x all seeds).
+        timer: progress.
+
+    Returns:
+        ``Design`` with sobol.csv and sobol_sample.csv.
+    """
+    n_seeds = len(seeds)
+    problem = sobol_problem(list(names), [(1.0 - bound, 1.0 + bound)] * len(names))
+    rows = n_base * (len(names) + 2)
+    rows_per_call = max(1, (batch_size or 32 * n_seeds) // n_seeds)
+    ev = closed_loop_evaluator(cfg, dist, base_key, seeds, list(names),
+                               batch_for(rows_per_call * n_seeds, batch_size, cfg.vector_width), timer)
+    X, outs, idx = sobol(problem, n_base, ev, seed=sample_seed, rows_per_call=rows_per_call,
+                         num_resamples=resamples, analyse=("y", "lost_fraction"))
+    lost = float(np.mean(outs["lost_fraction"]))
+    table = sobol_table(problem, idx, lost)
+    sample = pd.DataFrame(X, columns=[f"scale_{n}" for n in names])
+    sample["log_J"] = outs["y"]
+    sample["lost_fraction"] = outs["lost_fraction"]
+    sample["cte_mean_tracked"] = outs["cte_mean_tracked"]
+    extra = dict(problem=problem, n_base=n_base, sample_rows=rows, n_runs=rows * n_seeds,
+                 salib="SALib.sample.sobol.sample(calc_second_order=False, scramble=True) + "
+                       "SALib.analyze.sobol.analyze(calc_second_order=False, conf_level=0.95)",
+                 top5_ST=table.sort_values("ST", ascending=False).parameter.head(5).tolist())
+    return Design({"sobol.csv": table, "sobol_sample.csv": sample}, [("sobol.png", "sobol_bars", table)],
+                  extra, lost, table.round(4).to_string(index=False))
+
+
+def run_grad(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, fd_step: float, fd_step_coarse: float = 0.0,
+             batch_size: int = 0, timer: Timer | None = None) -> Design:
+    """dJ/d(scale) at Table 1 by ``jax.jacfwd`` through the closed loop (``grad_ad``), against central
+    differences (``grad_fd``) at ``fd_step`` and, when positive, a coarse ``fd_step_coarse``.
+
+    Args:
+        cfg, dist, base_key, seeds: as for ``evaluate``.
+        names: the coefficients (of ``COEFFS``) to differentiate by.
+        fd_step, fd_step_coarse: the relative steps of the differences (coarse 0: none).
+        batch_size: runs per compiled call of the differences (0: 2 runs per coefficient).
+        timer: progress of the differences (restarted after the AD gradient).
+
+    Returns:
+        ``Design`` with gradients.csv.
+    """
+    names = tuple(names)
+    steps_fd = [fd_step] + ([fd_step_coarse] if fd_step_coarse > 0 else [])
+    tg = time.time()
+    J, g_ad, n_lost = grad_ad(cfg, dist, base_key, seeds, names)
+    ad_s = time.time() - tg
+    if timer is not None:
+        timer.restart()
+    fds = [grad_fd(cfg, dist, base_key, seeds, names, h, batch_for(2 * len(names), batch_size, cfg.vector_width),
+                   timer) for h in steps_fd]
+    table = gradient_table(names, J, g_ad, fds[0][0])
+    if len(fds) > 1:
+        table["grad_fd_coarse"] = fds[1][0]
+    top5 = table.reindex(table.dlogJ_dlogp_ad.abs().sort_values(ascending=False).index).parameter.head(5).tolist()
+    extra = dict(J_nominal_m=J, lost_seeds_nominal=n_lost, fd_step=fd_step, fd_step_coarse=fd_step_coarse or None,
+                 ad_s_incl_compile=ad_s, fd_lost_fraction_max=float(max(f[1].max() for f in fds)),
+                 top5_abs_dlogJ_dlogp=top5)
+    text = f"J = {J:.6g} m at Table 1 ({n_lost} of {len(seeds)} seeds lost)\n" + table.to_string(index=False)
+    return Design({"gradients.csv": table}, [("gradients.png", "gradient_bars", table)], extra,
+                  n_lost / len(seeds), text)
+
+
+OUTPUT = ("J = mean over seeds of the per-seed mean cross-track error after 5 s, a lost seed counted as the loss "
+          "threshold; sobol and grad normalised: log J")

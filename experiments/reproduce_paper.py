@@ -33,9 +33,7 @@ from auvjax import cli, params, reproduction  # noqa: E402  (plain Python: optio
 TOOL = "reproduce_paper"
 PLANTS = ("kinematic", "dynamic")
 READINGS = tuple(reproduction.READINGS)  # the best fit first
-TABLES = {"raster": "table2.csv", "sinusoid": "table3.csv"}
-CHECK_TOL = {"float64": 1e-6, "float32": 1e-4}
-WINDOWS = {"t>5": True, "t>=5": False}  # metrics.stats(strict=...)
+TABLES = dict(zip(reproduction.TRAJECTORIES, ("table2.csv", "table3.csv")))
 CONFIG = "reproduce_paper_config.json"
 
 
@@ -88,31 +86,22 @@ def main(argv=None):
     commit = cli.git_commit()  # the code this run starts with
     runstore.RunStore.open(args.out, TOOL, args.run_options, outputs=outputs if args.out_state.replace else ())
     t_start = time.time()
-    jobs = [(t, p, r, "float64") for r in args.readings for t in TABLES for p in args.plants]
-    if args.check == "all":
-        jobs += [("raster", p, args.readings[0], "float32") for p in args.plants]
-    rows, readings, checks = [], [], []
-    for traj, plant, reading, dtype in tqdm(jobs, desc="table runs", unit="batch", disable=args.quiet):
-        cfg, traces = reproduction.run_table(traj, plant, reading, dtype, args.seed, args.steps, args.controller,
-                                             args.vehicle)
-        if dtype == "float64":
-            for d, tr in traces.items():
-                for window, strict in WINDOWS.items():
-                    r = reproduction.table_row(traj, d, plant, reading, tr, strict)
-                    readings.append(dict(r, window=window))
-                    if strict:
-                        rows.append({k: v for k, v in r.items() if k != "t_max_s"})
-            if not args.no_figures and reading == args.readings[0]:
-                plots.paper_figures(cfg, traces, f"{traj}_{plant}", f"{traj}, {plant} plant",
-                                    os.path.join(args.out, "figures"))
-        if args.check == "all":
-            checks += reproduction.check_rows(cfg, traces, traj, plant, reading, dtype, CHECK_TOL[dtype])
+
+    def figures(cfg, traces, traj, plant, reading):
+        if not args.no_figures and reading == args.readings[0]:
+            plots.paper_figures(cfg, traces, f"{traj}_{plant}", f"{traj}, {plant} plant",
+                                os.path.join(args.out, "figures"))
+
+    rows, readings, checks = reproduction.run_tables(
+        args.readings, args.plants, args.seed, args.steps, args.controller, args.vehicle, args.check == "all",
+        on_traces=figures, progress=lambda jobs: tqdm(jobs, desc="table runs", unit="batch", disable=args.quiet))
     tables = pd.DataFrame(rows)
     for traj, fname in TABLES.items():
         io.write_csv(tables[tables.trajectory == traj], os.path.join(args.out, fname))
     io.write_csv(pd.DataFrame(readings), os.path.join(args.out, "table_readings.csv"))
     if checks:
         io.write_csv(pd.DataFrame(checks), os.path.join(args.out, "qp_check.csv"))
+    pct = None
     if args.percentile_seeds:
         per_seed = {traj: reproduction.per_seed_random(traj, args.readings[0], args.percentile_seeds,
                                                        args.steps, args.controller, quiet=args.quiet,
@@ -125,7 +114,14 @@ def main(argv=None):
     io.write_json(dict(options=args.run_options, wall_s=time.time() - t_start, window="t > 5 s",
                        readings={r: list(reproduction.READINGS[r]) for r in args.readings},
                        vehicle=params.load_vehicle(args.vehicle)._asdict(), **cli.provenance(commit)),
-                 os.path.join(args.out, CONFIG))
+                  os.path.join(args.out, CONFIG))
+    report(args, tables, checks, pct, time.time() - t_start)
+    return 0
+
+
+def report(args, tables, checks, pct, wall):
+    import pandas as pd
+
     pd.set_option("display.width", 160)
     for traj in TABLES:
         print(f"\n{traj} ({TABLES[traj]}):")
@@ -135,12 +131,11 @@ def main(argv=None):
         print("\nProxSuite check of every QP:")
         print(c.groupby("dtype")[["n_qps", "max_err", "n_over_tol"]].agg(
             {"n_qps": "sum", "max_err": "max", "n_over_tol": "sum"}).to_string())
-    if args.percentile_seeds:
+    if pct is not None:
         print(f"\nthe paper's random rows within {args.percentile_seeds} seeds (kinematic plant, bounds "
               f"{args.readings[0]}):")
         print(pct.round(4).to_string(index=False))
-    print(f"\nwall time {time.time() - t_start:.1f} s; outputs in {args.out}/")
-    return 0
+    print(f"\nwall time {wall:.1f} s; outputs in {args.out}/")
 
 
 if __name__ == "__main__":

@@ -41,11 +41,8 @@ from auvjax import cli, params  # noqa: E402  (plain Python: validation runs bef
 TOOL = "robustness"
 GROUPS = ("all", "added_mass", "linear_damping", "quadratic_damping", "restoring")  # robustness.GROUPS
 ERRORS = "0,0.005,0.01,0.02,0.05,0.1,0.2,0.3,0.5,0.7,0.9"
-CHECK_TOL = {"float64": 1e-6, "float32": 1e-4}
 MECHANISM_PLOT_S = 30.0  # the mechanism figure shows the first 30 s
 OUTPUTS = ("margin.csv", "per_seed.csv", "qp_check.csv", "config.json", "margin.png")
-PER_SEED = ("seed", "lost", "time_to_loss", "cte_mean", "cte_max", "relaxed_steps", "not_converged_steps",
-            "diverged")
 
 
 def build_parser():
@@ -242,118 +239,67 @@ def main(argv=None):
     if args.timing_only:
         return time_controllers(args, controllers)
 
-    import jax.numpy as jnp
-    import numpy as np
-    import pandas as pd
     from tqdm import tqdm
 
-    from auvjax import disturbances, io, montecarlo, robustness, runstore
+    from auvjax import check, disturbances, io, montecarlo, robustness, runstore
 
-    dist = disturbances.parse(args.disturbance)
-    base_key = jax.random.key(args.base_seed)
-    tol = CHECK_TOL[args.dtype]
-    n_check = args.seeds if args.check == "all" else 0 if args.check == "none" else min(int(args.check), args.seeds)
-    # unique runs per controller: error 0 is the same nominal plant for every group
-    points = [(g, e) for g in groups for e in errors]
-    runs = {}
-    for g, e in points:
-        runs.setdefault(tuple(robustness.fractions(g, e)), []).append((g, e))
-    batch_size = min(args.batch_size, args.seeds)
-    seed_batches = list(montecarlo.batches(0, args.seeds, batch_size))
-
-    store = runstore.RunStore.open(args.out, TOOL, options, outputs=OUTPUTS, resume=out_state.resume)
-    saved = set(store.completed()) if out_state.resume else set()
-    bar = tqdm(total=len(controllers) * len(runs) * args.seeds, unit="run", disable=args.quiet, desc="margin",
-               smoothing=0.05)
-    t0 = time.time()
-    per_seed, margin, checks, timing = [], [], [], {}
-    idx = 0  # global batch index: the RunStore key
+    configs = {}
     for c in controllers:
         sim, vehicle = sim_config(args, c)
-        cfg = montecarlo.MCConfig(sim=sim, param_error=robustness.PARAM_ERROR, loss_threshold_m=args.loss_threshold,
-                                  vehicle=vehicle)
-        first_s, warm_s, warm_n = None, 0.0, 0
-        for frac, members in runs.items():
-            fr = jnp.asarray(np.asarray(frac), dtype=sim.dtype)
-            parts = []
-            for seeds, n in seed_batches:
-                b = store.load(idx) if idx in saved else None
-                if b is None or not np.array_equal(b.get("seed"), seeds[:n]):
-                    tb = time.time()
-                    n_dev = montecarlo.devices_for(len(seeds), cfg.vector_width)
-                    res = jax.tree.map(np.asarray, montecarlo.run_batch_sharded(cfg, dist, base_key, jnp.asarray(seeds),
-                                                                                n_dev, fr))
-                    dt = time.time() - tb
-                    if first_s is None:
-                        first_s = dt
-                    else:
-                        warm_s, warm_n = warm_s + dt, warm_n + n
-                    b = {k: np.asarray(getattr(res, k))[:n] for k in PER_SEED if k != "seed"}
-                    b["seed"] = np.asarray(seeds[:n], dtype=np.int64)
-                    todo = [i for i in range(n) if seeds[i] < n_check and not b["lost"][i]]
-                    b["check_err"] = montecarlo.check_runs(sim, res, todo).reshape(-1)
-                    store.save(idx, b)
-                parts.append(b)
-                idx += 1
-                bar.update(n)
-            cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-            errs = cat.pop("check_err")
-            for g, e in members:
-                margin.append(robustness.margin_row(c, g, e, cat["lost"], cat["time_to_loss"], cat["cte_mean"]))
-                checks.append(dict(controller=c, group=g, error=e, n_qps=errs.size,
-                                   max_err=float(errs.max()) if errs.size else float("nan"),
-                                   n_over_tolerance=int((errs > tol).sum()), tolerance=tol))
-                per_seed.append(pd.DataFrame(dict(controller=c, group=g, error=e, **cat)))
-        timing[c] = dict(first_batch_s_incl_compile=first_s,
-                         seconds_per_seed=warm_s / warm_n if warm_n else None, seeds_timed=warm_n)
+        configs[c] = montecarlo.MCConfig(sim=sim, param_error=robustness.PARAM_ERROR,
+                                         loss_threshold_m=args.loss_threshold, vehicle=vehicle)
+    tol = check.TOLERANCE[args.dtype]
+    n_check = cli.checked_seeds(args.check, args.seeds)
+    store = runstore.RunStore.open(args.out, TOOL, options, outputs=OUTPUTS, resume=out_state.resume)
+    n_points = len({tuple(robustness.fractions(g, e)) for g in groups for e in errors})
+    bar = tqdm(total=len(controllers) * n_points * args.seeds, unit="run", disable=args.quiet, desc="margin",
+               smoothing=0.05)
+    t0 = time.time()
+    m = robustness.run_margin(configs, groups, errors, disturbances.parse(args.disturbance),
+                              jax.random.key(args.base_seed), args.seeds, args.batch_size, n_check, tol, store,
+                              store.completed() if out_state.resume else (), progress=bar.update)
     bar.close()
-    wall = time.time() - t0
-
-    rank = {**{c: i for i, c in enumerate(controllers)}, **{g: i for i, g in enumerate(groups)}}
-    margin = sorted(margin, key=lambda r: (rank[r["controller"]], rank[r["group"]], r["error"]))
-    margin = pd.DataFrame(margin, columns=list(robustness.MARGIN_COLUMNS))
-    seeds = pd.concat(per_seed, ignore_index=True).rename(columns={
-        "time_to_loss": "time_to_loss_s", "cte_mean": "cte_mean_m", "cte_max": "cte_max_m",
-        "relaxed_steps": "state_limit_relaxed_steps", "not_converged_steps": "qp_not_converged_steps"})
-    seeds = seeds[["controller", "group", "error", "seed", "lost", "time_to_loss_s", "cte_mean_m", "cte_max_m",
-                   "state_limit_relaxed_steps", "qp_not_converged_steps", "diverged"]]
-    checks = pd.DataFrame(checks)
-    n_qps = int(checks.n_qps.sum()) if len(checks) else 0
+    n_qps = int(m.qp_check.n_qps.sum()) if len(m.qp_check) else 0
+    qp_check = dict(n_qps=n_qps, max_err=float(m.qp_check.max_err.max()) if n_qps else None,
+                    n_over_tolerance=int(m.qp_check.n_over_tolerance.sum()) if len(m.qp_check) else 0, tolerance=tol)
     config = dict(
-        options=options, **cli.provenance(commit), vehicle=vehicle._asdict(), wall_s=wall, timing=timing,
-        n_runs=len(controllers) * len(runs) * args.seeds,
+        options=options, **cli.provenance(commit), vehicle=vehicle._asdict(), wall_s=time.time() - t0,
+        timing=m.timing, n_runs=m.n_runs,
         interval="Wilson score interval, 95 % (z = 1.959964), of the lost fraction k / n",
         loss=f"cross-track error > {args.loss_threshold} m at any step with t >= 5 s, or state outside the envelope "
              f"(non-finite, |pitch| >= pi/2 - 1e-3, error >= 1 km)",
         error_zero="error 0 (nominal plant) is run once per controller and reported for every group",
-        groups={g: list(params.GROUPS[g]) for g in groups},
-        qp_check=dict(n_qps=n_qps, max_err=float(checks.max_err.max()) if n_qps else None,
-                      n_over_tolerance=int(checks.n_over_tolerance.sum()) if len(checks) else 0, tolerance=tol))
-    io.write_csv(margin, os.path.join(args.out, "margin.csv"))
-    io.write_csv(seeds, os.path.join(args.out, "per_seed.csv"))
-    io.write_csv(checks, os.path.join(args.out, "qp_check.csv"))
+        groups={g: list(params.GROUPS[g]) for g in groups}, qp_check=qp_check)
+    io.write_csv(m.margin, os.path.join(args.out, "margin.csv"))
+    io.write_csv(m.per_seed, os.path.join(args.out, "per_seed.csv"))
+    io.write_csv(m.qp_check, os.path.join(args.out, "qp_check.csv"))
     io.write_json(config, os.path.join(args.out, "config.json"))
     if not args.no_figures:
         from auvjax import plots
 
-        plots.margin(margin, f"{cli.tag(args.trajectory)}, {args.disturbance} disturbance, {args.plant} plant, "
-                             f"{args.seeds} seeds per point", os.path.join(args.out, "margin.png"))
+        plots.margin(m.margin, f"{cli.tag(args.trajectory)}, {args.disturbance} disturbance, {args.plant} plant, "
+                               f"{args.seeds} seeds per point", os.path.join(args.out, "margin.png"))
     store.finish()
+    report(args, m, config)
+    return 0
+
+
+def report(a, m, config):
+    """The margin table, each controller's pace and the ProxSuite check."""
+    import pandas as pd
 
     pd.set_option("display.width", 160)
-    print(margin.round(4).to_string(index=False))
-    for c, tm in timing.items():
+    print(m.margin.round(4).to_string(index=False))
+    for c, tm in m.timing.items():
         if tm["seconds_per_seed"] is not None:
             print(f"{c}: {tm['seconds_per_seed']:.3f} s per seed (first batch incl. compile "
                   f"{tm['first_batch_s_incl_compile']:.1f} s)")
-    print(f"\n{config['n_runs']} runs in {wall:.1f} s; ProxSuite check: {n_qps} QPs"
-          + (f", max err {config['qp_check']['max_err']:.2e}, {config['qp_check']['n_over_tolerance']} over {tol:g}"
-             if n_qps else ""))
-    if config["qp_check"]["n_over_tolerance"]:
-        cli.warn(f"{config['qp_check']['n_over_tolerance']} QPs differ from ProxSuite by more than {tol:g} "
-                 f"(qp_check.csv)")
-    print(f"outputs in {args.out}/")
-    return 0
+    q, tol = config["qp_check"], config["qp_check"]["tolerance"]
+    print(f"\n{m.n_runs} runs in {config['wall_s']:.1f} s; ProxSuite check: {q['n_qps']} QPs"
+          + (f", max err {q['max_err']:.2e}, {q['n_over_tolerance']} over {tol:g}" if q["n_qps"] else ""))
+    if q["n_over_tolerance"]:
+        cli.warn(f"{q['n_over_tolerance']} QPs differ from ProxSuite by more than {tol:g} (qp_check.csv)")
+    print(f"outputs in {a.out}/")
 
 
 if __name__ == "__main__":

@@ -152,26 +152,6 @@ def validate(p, a):
     return prm
 
 
-class Timer:
-    """Wall time of the compiled batches: the first (with compile) apart from the rest."""
-
-    def __init__(self, bar):
-        self.bar, self.t0, self.first_s, self.first_runs, self.runs, self.last = bar, time.time(), None, 0, 0, None
-
-    def __call__(self, n):
-        now = time.time()
-        if self.first_s is None:
-            self.first_s, self.first_runs = now - self.t0, n
-        self.runs += n
-        self.last = now
-        self.bar.update(n)
-
-    def report(self):
-        rest = self.runs - self.first_runs
-        per = (self.last - self.t0 - self.first_s) / rest if rest > 0 else None
-        return dict(runs=self.runs, first_batch_s_incl_compile=self.first_s, s_per_run_after_first_batch=per)
-
-
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -183,7 +163,6 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     import numpy as np
-    import pandas as pd
     from tqdm import tqdm
 
     from auvjax import disturbances, io, montecarlo
@@ -194,110 +173,52 @@ def main(argv=None):
                                              dict(stop_lost_m=args.loss_threshold)))
     cfg = montecarlo.MCConfig(sim=sim, vector_width=args.vector_width, loss_threshold_m=args.loss_threshold,
                               vehicle=vehicle)
-    threshold = sens.loss_threshold(cfg)
-    dist = disturbances.parse(args.disturbance)
-    key = jax.random.key(args.base_seed)
-    seeds = np.arange(args.seeds)
-    width = args.vector_width
-
-    def batch(runs):  # the default batch, a multiple of the vector width
-        return args.batch_size or -(-runs // width) * width
-
+    dist, key, seeds = disturbances.parse(args.disturbance), jax.random.key(args.base_seed), np.arange(args.seeds)
+    names = [c for c, _ in prm]
+    total = {"oat": len(prm) * args.points if args.cmd == "oat" else 0,
+             "sobol": args.n_base * (len(names) + 2) if args.cmd == "sobol" else 0,
+             "grad": 2 * len(names) * (1 + (args.fd_step_coarse > 0)) if args.cmd == "grad" else 0}[args.cmd]
+    bar = tqdm(total=total * args.seeds, unit="run", disable=args.quiet, desc=args.cmd, smoothing=0.1)
+    timer = sens.Timer(bar)
     t0 = time.time()
-    bar = tqdm(unit="run", disable=args.quiet, desc=args.cmd, smoothing=0.1)
-    timer = Timer(bar)
-    out = args.out
-    extra = {}
-    os.makedirs(out, exist_ok=True)
     if args.cmd == "oat":
-        grid = sens.oat_grid(args.range, args.points)
-        design = sens.oat_design(prm, grid)
-        bar.total = design.shape[0] * args.seeds
-        r = sens.evaluate(cfg, dist, key, seeds, design, batch(args.points * args.seeds), timer)
-        table = sens.oat_table(prm, grid, r, threshold)
-        tor = sens.tornado_table(table)
-        io.write_csv(table, os.path.join(out, "oat.csv"))
-        io.write_csv(tor, os.path.join(out, "oat_tornado.csv"))
-        extra = dict(grid=grid.tolist(), parameters={k: list(v) for k, v in prm},
-                     n_runs=int(design.shape[0] * args.seeds),
-                     top5=tor.parameter.head(5).tolist(), lost_fraction_overall=float(np.mean(r.lost)))
-        figures = [("oat_curves.png", "oat_curves", table), ("oat_tornado.png", "tornado", tor)]
-        print(tor.head(10).to_string(index=False))
-        lost_any = float(np.mean(r.lost))
+        d = sens.run_oat(cfg, dist, key, seeds, prm, args.range, args.points, args.batch_size, timer)
     elif args.cmd == "sobol":
-        names = [c for c, _ in prm]
-        problem = sens.sobol_problem(names, [(1.0 - args.bound, 1.0 + args.bound)] * len(names))
-        rows = args.n_base * (len(names) + 2)
-        bar.total = rows * args.seeds
-        rows_per_call = max(1, (args.batch_size or 32 * args.seeds) // args.seeds)
-        ev = sens.closed_loop_evaluator(cfg, dist, key, seeds, names, batch(rows_per_call * args.seeds), timer)
-        X, outs, idx = sens.sobol(problem, args.n_base, ev, seed=args.sample_seed, rows_per_call=rows_per_call,
-                                  num_resamples=args.resamples, analyse=("y", "lost_fraction"))
-        lost_any = float(np.mean(outs["lost_fraction"]))
-        table = sens.sobol_table(problem, idx, lost_any)
-        sample = pd.DataFrame(X, columns=[f"scale_{n}" for n in names])
-        sample["log_J"] = outs["y"]
-        sample["lost_fraction"] = outs["lost_fraction"]
-        sample["cte_mean_tracked"] = outs["cte_mean_tracked"]
-        io.write_csv(table, os.path.join(out, "sobol.csv"))
-        io.write_csv(sample, os.path.join(out, "sobol_sample.csv"))
-        extra = dict(problem=problem, n_base=args.n_base, sample_rows=rows, n_runs=rows * args.seeds,
-                     salib="SALib.sample.sobol.sample(calc_second_order=False, scramble=True) + "
-                           "SALib.analyze.sobol.analyze(calc_second_order=False, conf_level=0.95)",
-                     top5_ST=table.sort_values("ST", ascending=False).parameter.head(5).tolist())
-        figures = [("sobol.png", "sobol_bars", table)]
-        print(table.round(4).to_string(index=False))
+        d = sens.run_sobol(cfg, dist, key, seeds, names, args.bound, args.n_base, args.sample_seed, args.resamples,
+                           args.batch_size, timer)
     else:
-        names = tuple(c for c, _ in prm)
-        steps_fd = [args.fd_step] + ([args.fd_step_coarse] if args.fd_step_coarse > 0 else [])
-        bar.total = 2 * len(names) * args.seeds * len(steps_fd)
         if not args.quiet:
             print(f"jax.jacfwd through the closed loop: {len(names)} tangents x {args.seeds} seeds ...",
                   file=sys.stderr)
-        tg = time.time()
-        J, g_ad, n_lost = sens.grad_ad(cfg, dist, key, seeds, names)
-        ad_s = time.time() - tg
-        timer.t0 = time.time()  # the finite differences' batches are timed from here
-        fds = [sens.grad_fd(cfg, dist, key, seeds, names, h, batch(2 * len(names)), timer)
-               for h in steps_fd]
-        table = sens.gradient_table(names, J, g_ad, fds[0][0])
-        if len(fds) > 1:
-            table["grad_fd_coarse"] = fds[1][0]
-        io.write_csv(table, os.path.join(out, "gradients.csv"))
-        lost_any = n_lost / args.seeds
-        extra = dict(J_nominal_m=J, lost_seeds_nominal=n_lost, fd_step=args.fd_step,
-                     fd_step_coarse=args.fd_step_coarse or None, ad_s_incl_compile=ad_s,
-                     fd_lost_fraction_max=float(max(f[1].max() for f in fds)),
-                     top5_abs_dlogJ_dlogp=table.reindex(table.dlogJ_dlogp_ad.abs().sort_values(ascending=False)
-                                                        .index).parameter.head(5).tolist())
-        figures = [("gradients.png", "gradient_bars", table)]
-        print(f"J = {J:.6g} m at Table 1 ({n_lost} of {args.seeds} seeds lost)")
-        print(table.to_string(index=False))
+        d = sens.run_grad(cfg, dist, key, seeds, names, args.fd_step, args.fd_step_coarse, args.batch_size, timer)
     bar.close()
     wall = time.time() - t0
+    print(d.text)
+    os.makedirs(args.out, exist_ok=True)
+    for name, table in d.tables.items():
+        io.write_csv(table, os.path.join(args.out, name))
     if not args.no_figures:
         from auvjax import plots
 
-        for name, fn, data in figures:
-            getattr(plots, fn)(data, os.path.join(out, name))
+        for name, fn, data in d.figures:
+            getattr(plots, fn)(data, os.path.join(args.out, name))
+    io.write_json(dict(options=cli.options(args), **cli.provenance(commit), vehicle=vehicle._asdict(), wall_s=wall,
+                       loss_threshold_m=sens.loss_threshold(cfg), output=sens.OUTPUT, **timer.report(), **d.extra),
+                  os.path.join(args.out, f"{args.cmd}_config.json"))
+    report(args, timer.report(), wall, d.lost_fraction, sens.loss_threshold(cfg))
+    return 0
 
-    config = dict(options=cli.options(args), **cli.provenance(commit), vehicle=vehicle._asdict(), wall_s=wall,
-                  loss_threshold_m=threshold,
-                  output="J = mean over seeds of the per-seed mean cross-track error after 5 s, a lost seed "
-                         "counted as the loss threshold; sobol and grad normalised: log J",
-                  **timer.report(), **extra)
-    io.write_json(config, os.path.join(out, f"{args.cmd}_config.json"))
-    rep = timer.report()
+
+def report(a, rep, wall, lost, threshold):
     per = rep["s_per_run_after_first_batch"]
-    print(f"\n{args.cmd}: {rep['runs']} closed-loop runs in {wall:.1f} s (first batch incl. compile "
+    print(f"\n{a.cmd}: {rep['runs']} closed-loop runs in {wall:.1f} s (first batch incl. compile "
           f"{rep['first_batch_s_incl_compile'] or 0:.1f} s" + (f", then {per:.3f} s per run" if per else "") + ")")
-    if args.cmd == "sobol" and lost_any > 0.9:
+    if a.cmd == "sobol" and lost > 0.9:
         cli.warn("most runs of the sample lost the path: log J is nearly constant and its indices describe loss, "
                  "not tracking; try a smaller --bound, fewer --params or another --controller")
-    if lost_any > 0:
-        cli.warn(f"{lost_any:.1%} of the runs lost the path (counted at {threshold:g} m in J, see lost_fraction)")
-    print(f"outputs in {out}/")
-    return 0
+    if lost > 0:
+        cli.warn(f"{lost:.1%} of the runs lost the path (counted at {threshold:g} m in J, see lost_fraction)")
+    print(f"outputs in {a.out}/")
 
 
 if __name__ == "__main__":

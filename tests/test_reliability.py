@@ -19,7 +19,7 @@ import pandas as pd
 import pytest
 from lanes import SIM, engine_lanes
 
-from auvjax import cli, closedloop, disturbances, io, montecarlo, runstore, trajectories
+from auvjax import check, cli, closedloop, disturbances, io, montecarlo, runstore, trajectories
 from auvjax.params import FALCON
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -243,7 +243,7 @@ def test_name_tables_match_the_package():
     assert cli.TRAJECTORIES == tuple(trajectories.TRAJECTORIES)
     assert cli.DISTURBANCES == tuple(disturbances.PAPER)
     assert cli.PLANTS == closedloop.PLANTS
-    assert set(cli.DTYPES) == set(mc.CHECK_TOL)
+    assert set(cli.DTYPES) == set(check.TOLERANCE)
     for spec in ("none", "random", "random+current", "wave+random+current", "storm", "random+", "", "Random"):
         try:
             disturbances.parse(spec)

@@ -61,13 +61,10 @@ def _per_seed(lost, cte_mean):
 
 
 def test_summary_excludes_lost_seeds_and_counts_them():
-    """experiments/monte_carlo.py summary: statistics over the seeds that kept the path, the lost
+    """summary.csv (montecarlo.summary_table): statistics over the seeds that kept the path, the lost
     ones counted beside every statistic (n_lost, lost_fraction) and in the row 'lost'."""
-    sys.path.insert(0, os.path.join(ROOT, "experiments"))
-    import monte_carlo
-
     cte = np.array([0.4, 0.5, 30.0, 0.6, 45.0])
-    summ = monte_carlo.summarize(_per_seed([False, False, True, False, True], cte)).set_index("metric")
+    summ = montecarlo.summary_table(_per_seed([False, False, True, False, True], cte)).set_index("metric")
     row = summ.loc["cte_mean_m"]
     assert row["n"] == 3
     np.testing.assert_allclose(row["mean"], 0.5)
