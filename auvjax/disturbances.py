@@ -32,7 +32,17 @@ NAMES = ("none", *PAPER)
 
 
 def parse(spec: str) -> DisturbanceParams:
-    """'none', 'random', 'current', 'wave' or sums such as 'random+current'."""
+    """The disturbance model of a spec.
+
+    Args:
+        spec: "none", "random" (61), "current" (62), "wave" (63) or a sum such as "random+current".
+
+    Returns:
+        ``DisturbanceParams`` with the paper's parameters of each named part.
+
+    Raises:
+        ValueError: an unknown part.
+    """
     parts = [p.strip() for p in spec.split("+")]
     if spec.strip() == "none":
         return DisturbanceParams()

@@ -14,7 +14,14 @@ ENVELOPE_PITCH = 0.5 * math.pi - 1e-3
 
 
 def cross_track_error(p, pd):
-    """Euclidean distance (m) between actual and desired positions, last axis of size 3."""
+    """Euclidean distance between actual and desired positions.
+
+    Args:
+        p, pd: actual and desired positions (m), last axis of size 3 (any leading shape).
+
+    Returns:
+        The cross-track error (m), shape ``p.shape[:-1]``.
+    """
     return jnp.sqrt(jnp.sum((p - pd) ** 2, axis=-1))
 
 
@@ -36,6 +43,15 @@ def stats(cte, t, t_skip: float = T_SKIP, strict: bool = True) -> CTEStats:
 
     "After 5 seconds" read as t > 5 s, the first sample at 5.5 s: it reproduces the paper's
     deterministic rows of Table 2 where t >= 5 s does not (docs/reproduction.md).
+
+    Args:
+        cte: (steps,) cross-track error of one run (m).
+        t: (steps,) sample times (s).
+        t_skip: the start-up the statistics leave out (s).
+        strict: window t > t_skip (True) or t >= t_skip.
+
+    Returns:
+        ``CTEStats``: max, min, mean, rms and final error over the window.
     """
     keep = window(t, t_skip, strict)
     n = jnp.sum(keep)

@@ -172,9 +172,55 @@ def dense_operators(qp: QP, settings: Settings = Settings()) -> Operators:
     return Operators(d=d, e=e, kinv=lambda r: Kinv @ r, cs=lambda x: Cs @ x, cst=lambda y: Cs.T @ y)
 
 
+class Scaled(NamedTuple):
+    """A QP in the solver's scaled units (xs = x / d, rows e * C x) and what every piece of ``solve`` reads."""
+
+    qp: QP  # the original data
+    ops: Operators
+    fs: jax.Array  # d * f
+    lbs: jax.Array  # lb / d
+    ubs: jax.Array
+    ls: jax.Array  # e * l
+    us: jax.Array
+    mus: jax.Array | None  # the rows' penalties mu / e (None: hard rows)
+    tol: float  # absolute tolerance (``_tol``)
+    u_fin: jax.Array  # u, its infinite entries 0 (the primal residual's scale)
+    scale_d: jax.Array  # 1 + |f|_inf (the dual residual's scale)
+
+
+class ADMMState(NamedTuple):
+    """The ADMM iterate on the scaled problem; dyb, dyc: the last multiplier step (hard rows: the
+    infeasibility certificate reads it; zeros otherwise)."""
+
+    xs: jax.Array
+    zb: jax.Array
+    zc: jax.Array
+    yb: jax.Array
+    yc: jax.Array
+    dyb: jax.Array
+    dyc: jax.Array
+
+
+class Outcome(NamedTuple):
+    """A solve path's answer before ``_finish`` reports it: the point (original units), the rows paid
+    for, whether a polish was accepted, whether it converged, and an infeasibility certificate."""
+
+    x: jax.Array
+    y_b: jax.Array
+    y_c: jax.Array
+    sat: jax.Array
+    polished: jax.Array
+    converged: jax.Array
+    certificate: jax.Array
+
+
 def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
           ops: Operators | None = None, budget=None) -> Result:
     """Solve one QP. Batch with ``jax.vmap``; jit at the caller's boundary.
+
+    The pieces: ``_scaled`` (the problem in scaled units), ``_init`` (the ADMM state, cold or warm),
+    ``_admm`` (iterations), ``_polish_admm`` (the active-set polish of an iterate), ``_fallback`` (the
+    interior point and its polish), ``_finish`` (residuals, status, ``Result``).
 
     Args:
         qp: the problem data.
@@ -190,24 +236,29 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
         ``Result``: the solution (inside the box), multipliers, residuals, ADMM iterations run and
         status flags (converged, polished, relaxed, infeasible, fallback); it never raises.
     """
-    H, f, C, l, u, lb, ub = qp
-    n, m = f.shape[0], C.shape[0]
-    dtype = f.dtype
-    tol = _tol(settings, dtype)
-    mu = settings.penalty
-    soft = mu != float("inf")
-    rho, sigma, alpha = settings.rho, settings.sigma, settings.alpha
-    iters = settings.iters if warm is not None else settings.iters_cold
+    sp = _scaled(qp, settings, ops)
+    if warm is None and ops is None and settings.cold_ipm:
+        out = _fallback(sp, settings, (qp.f, qp.l, qp.u, qp.lb, qp.ub, jnp.arange(qp.C.shape[0])))
+        return _finish(sp, settings, out, jnp.array(0, jnp.int32), jnp.array(True), None)
+    return _finish(sp, settings, *_run_admm(sp, settings, _init(sp, warm), warm is not None, budget))
 
-    ops_given = ops is not None
+
+def _scaled(qp: QP, settings: Settings, ops: Operators | None) -> Scaled:
+    f, l, u, lb, ub = qp.f, qp.l, qp.u, qp.lb, qp.ub
+    tol = _tol(settings, f.dtype)
+    mu = settings.penalty
     if ops is None:
         ops = dense_operators(qp, settings)
     d, e = ops.d, ops.e
-    fs = d * f
-    ls, us = e * l, e * u
-    lbs, ubs = lb / d, ub / d
-    mus = mu / e if soft else None
+    mus = mu / e if mu != float("inf") else None
+    return Scaled(qp, ops, d * f, lb / d, ub / d, e * l, e * u, mus, tol, jnp.where(jnp.isfinite(u), u, 0.0),
+                  1.0 + jnp.max(jnp.abs(f)))
 
+
+def _init(sp: Scaled, warm: Warm | None) -> ADMMState:
+    """The ADMM's start: zero (cold) or the warm start in scaled units (row multipliers within the penalty)."""
+    n, m, dtype = sp.fs.shape[0], sp.ls.shape[0], sp.fs.dtype
+    d, e = sp.ops.d, sp.ops.e
     if warm is None:
         xs0 = jnp.zeros(n, dtype)
         yb0 = jnp.zeros(n, dtype)
@@ -216,222 +267,241 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
         xs0 = warm.x / d
         yb0 = warm.y_box * d
         yc0 = warm.y_c / e
-        if soft:
-            yc0 = jnp.clip(yc0, -mus, mus)
-    zb0 = jnp.clip(xs0, lbs, ubs)
-    zc0 = ops.cs(xs0)
+        if sp.mus is not None:
+            yc0 = jnp.clip(yc0, -sp.mus, sp.mus)
+    return ADMMState(xs0, jnp.clip(xs0, sp.lbs, sp.ubs), sp.ops.cs(xs0), yb0, yc0, jnp.zeros(n, dtype),
+                     jnp.zeros(m, dtype))
+
+
+def _admm(sp: Scaled, settings: Settings, state: ADMMState, k: int) -> ADMMState:
+    """k ADMM iterations (OSQP's, on the scaled problem) from ``state``."""
+    rho, sigma, alpha = settings.rho, settings.sigma, settings.alpha
+    soft = sp.mus is not None
+    ops = sp.ops
 
     def prox_rows(v):
         """z and y of the row update: projection (hard) or l1-distance prox (soft)."""
-        p = jnp.clip(v, ls, us)
-        r = v - p
-        y = rho * r
+        p = jnp.clip(v, sp.ls, sp.us)
+        y = rho * (v - p)
         if soft:
-            y = jnp.clip(y, -mus, mus)
+            y = jnp.clip(y, -sp.mus, sp.mus)
         return v - y / rho, y
 
     def body(_, c):
         # the iterate packed as (3, n) [xs; zb; yb] and (2, m) [zc; yc] (+ the multiplier steps when the rows
         # are hard, for the certificate): one fused update per stack instead of one per vector (docs/performance.md)
         (xs, zb, yb), (zc, yc) = c[0], c[1]
-        rhs = sigma * xs - fs + rho * zb - yb + ops.cst(rho * zc - yc)
+        rhs = sigma * xs - sp.fs + rho * zb - yb + ops.cst(rho * zc - yc)
         xt = ops.kinv(rhs)
         zct = ops.cs(xt)
         xs = alpha * xt + (1 - alpha) * xs
         wb = alpha * xt + (1 - alpha) * zb
         wc = alpha * zct + (1 - alpha) * zc
         vb = wb + yb / rho
-        zb_new = jnp.clip(vb, lbs, ubs)
+        zb_new = jnp.clip(vb, sp.lbs, sp.ubs)
         yb_new = rho * (vb - zb_new)
         zc_new, yc_new = prox_rows(wc + yc / rho)
         out = (jnp.stack([xs, zb_new, yb_new]), jnp.stack([zc_new, yc_new]))
         return out if soft else out + (yb_new - yb, yc_new - yc)
 
-    def admm(state, k):
-        """k ADMM iterations from the state tuple (xs, zb, zc, yb, yc, dyb, dyc)."""
-        xs, zb, zc, yb, yc, dyb, dyc = state
-        c = (jnp.stack([xs, zb, yb]), jnp.stack([zc, yc])) + (() if soft else (dyb, dyc))
-        c = jax.lax.fori_loop(0, k, body, c)
-        (xs, zb, yb), (zc, yc) = c[0], c[1]
-        return (xs, zb, zc, yb, yc) + ((dyb, dyc) if soft else c[2:])
+    s = state
+    c = (jnp.stack([s.xs, s.zb, s.yb]), jnp.stack([s.zc, s.yc])) + (() if soft else (s.dyb, s.dyc))
+    c = jax.lax.fori_loop(0, k, body, c)
+    (xs, zb, yb), (zc, yc) = c[0], c[1]
+    return ADMMState(xs, zb, zc, yb, yc, *((s.dyb, s.dyc) if soft else c[2:]))
 
-    init = (xs0, zb0, zc0, yb0, yc0, jnp.zeros(n, dtype), jnp.zeros(m, dtype))
-    u_fin = jnp.where(jnp.isfinite(u), u, 0.0)
-    scale_d = 1.0 + jnp.max(jnp.abs(f))
 
-    def iterate(state):
-        """The ADMM iterate in original units (the box is hard, so clip), saturated rows, scale."""
-        xs, zb, zc, yb, yc, _, _ = state
-        x_a = jnp.clip(d * zb, lb, ub)
-        sat = (jnp.abs(yc) >= mus * (1 - 1e-9)) if soft else jnp.zeros(m, bool)
-        scale_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(x_a)), jnp.max(jnp.abs(u_fin), initial=0.0))
-        return x_a, yb / d, yc * e, sat, jnp.where(sat, jnp.sign(yc), 0.0), scale_p
+def _admm_point(sp: Scaled, state: ADMMState):
+    """The ADMM iterate in original units (the box is hard, so clip), the rows paid for (the multiplier at
+    the penalty) with the side they miss, and the primal residual's scale."""
+    d, e = sp.ops.d, sp.ops.e
+    m = sp.ls.shape[0]
+    x_a = jnp.clip(d * state.zb, sp.qp.lb, sp.qp.ub)
+    sat = (jnp.abs(state.yc) >= sp.mus * (1 - 1e-9)) if sp.mus is not None else jnp.zeros(m, bool)
+    scale_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(x_a)), jnp.max(jnp.abs(sp.u_fin), initial=0.0))
+    return x_a, state.yb / d, state.yc * e, sat, jnp.where(sat, jnp.sign(state.yc), 0.0), scale_p
 
-    def polish(state):
-        """Polish rounds: the first guesses the active set from the ADMM iterate, later ones
-        from the previous round (a primal-dual active-set step); keep the first accepted.
-        early_exit: a while loop that stops at it (under vmap, once every lane has one)."""
-        _, zb, zc, yb, yc, _, _ = state
-        x_a, yb_a, yc_a, sat, sat_sign, scale_p = iterate(state)
 
-        def one_round(c):
-            r, guess, x_p, yb_p, yc_p, ok_p = c
-            args = (*guess, lbs, ubs, ls, us, sat, sat_sign, mu if soft else 0.0)
-            if ops.hinv is None:
-                x_r, yb_r, yc_r, ok_r = _polish(qp, ops, *args, settings.polish_rows, tol, scale_p, scale_d)
-            else:
-                x_r, yb_r, yc_r, ok_r = _polish_tiers(qp, ops, args, settings, tol, scale_p, scale_d)
-            take = ok_r & ~ok_p
-            x_p = jnp.where(take, jnp.clip(x_r, qp.lb, qp.ub), x_p)
-            yb_p = jnp.where(take, yb_r, yb_p)
-            yc_p = jnp.where(take, yc_r, yc_p)
-            xs_r = x_r / d
-            return r + 1, (xs_r, ops.cs(xs_r), yb_r * d, yc_r / e), x_p, yb_p, yc_p, ok_p | ok_r
+def _polish_admm(sp: Scaled, settings: Settings, state: ADMMState):
+    """Polish rounds: the first guesses the active set from the ADMM iterate, later ones
+    from the previous round (a primal-dual active-set step); keep the first accepted.
+    early_exit: a while loop that stops at it (under vmap, once every lane has one).
+    Returns ((x, y_box, y_c), accepted)."""
+    qp, ops = sp.qp, sp.ops
+    d, e = ops.d, ops.e
+    mu = settings.penalty if sp.mus is not None else 0.0
+    x_a, yb_a, yc_a, sat, sat_sign, scale_p = _admm_point(sp, state)
+    acc = Accuracy(sp.tol, scale_p, sp.scale_d)
 
-        c = (jnp.array(0, jnp.int32), (zb, zc, yb, yc), x_a, yb_a, yc_a, jnp.array(False))
-        if settings.early_exit:
-            c = jax.lax.while_loop(lambda c: ~c[5] & (c[0] < settings.polish_rounds), one_round, c)
+    def one_round(c):
+        r, (zb, zc, yb, yc), x_p, yb_p, yc_p, ok_p = c
+        pt = Point(zb, zc, yb, yc, sp.lbs, sp.ubs, sp.ls, sp.us, sat, sat_sign)
+        if ops.hinv is None:
+            x_r, yb_r, yc_r, ok_r = _polish(qp, ops, pt, mu, settings.polish_rows, acc)
         else:
-            for _ in range(settings.polish_rounds):
-                c = one_round(c)
-        return c[2:5], c[5]
+            x_r, yb_r, yc_r, ok_r = _polish_tiers(qp, ops, pt, mu, settings, acc)
+        take = ok_r & ~ok_p
+        x_p = jnp.where(take, jnp.clip(x_r, qp.lb, qp.ub), x_p)
+        yb_p = jnp.where(take, yb_r, yb_p)
+        yc_p = jnp.where(take, yc_r, yc_p)
+        xs_r = x_r / d
+        return r + 1, (xs_r, ops.cs(xs_r), yb_r * d, yc_r / e), x_p, yb_p, yc_p, ok_p | ok_r
 
-    def residuals(x, y_b, y_c, sat):
-        Cx = _cx(ops, x)
-        viol_rows = _row_violation(Cx, l, u)
-        box = jnp.max(jnp.maximum(jnp.maximum(lb - x, x - ub), 0.0))
-        prim = jnp.maximum(box, jnp.max(jnp.where(sat, 0.0, viol_rows), initial=0.0))
-        dual = jnp.max(jnp.abs(H @ x + f + y_b + _ctx(ops, y_c)))
-        return prim, dual, jnp.max(viol_rows, initial=0.0)
-
-    def fallback(inp):
-        """The interior point from scratch, then the dense polish on the active set it identifies.
-        ``inp``: the traced data it reads, passed in so that a while loop's barrier can tie them to
-        its carry (XLA would otherwise hoist the loop-invariant body and run it always)."""
-        f_, l_, u_, lb_, ub_, idx = inp
-        Cd = C if ops.rows is None else ops.rows(idx)  # the dense C only here (structured callers)
-        q = QP(H, f_, Cd, l_, u_, lb_, ub_)
-        Hs, Cs = d[:, None] * H * d[None, :], e[:, None] * Cd * d[None, :]
-        fs_, ls_, us_, lbs_, ubs_ = d * f_, e * l_, e * u_, lb_ / d, ub_ / d
-        mu_o = mu if soft else _HARD_PENALTY[jnp.dtype(dtype) == jnp.float64] * (1.0 + jnp.max(jnp.abs(f_)))
-        xs, z, _, t, w = _ipm(Hs, fs_, Cs, ls_, us_, lbs_, ubs_, mu_o / e, settings.ipm_iters, settings.early_exit)
-        yb, yc = z[:n] - z[n:2 * n], z[2 * n:2 * n + m] - z[2 * n + m:]
-        mus_ = mu_o / e
-        u_f = jnp.where(jnp.isfinite(u_), u_, 0.0)
-        sc_d = 1.0 + jnp.max(jnp.abs(f_))
-
-        def saturated(zc, yc):
-            """Rows paid for: the primal-dual active-set rule for the l1 penalty's prox (ADMM's
-            ``prox_rows`` with unit step): v = Cx + y beyond its bound by at least the penalty."""
-            if not soft:  # hard rows: nothing is paid for; a row the penalty point misses is a violation
-                return jnp.zeros(m, bool), jnp.zeros(m, dtype)
-            v = zc + yc
-            hi = jnp.isfinite(us_) & (v - jnp.where(jnp.isfinite(us_), us_, 0.0) >= mus_)
-            lo = jnp.isfinite(ls_) & (jnp.where(jnp.isfinite(ls_), ls_, 0.0) - v >= mus_) & ~hi
-            return hi | lo, jnp.where(hi, 1.0, jnp.where(lo, -1.0, 0.0))
-
-        def one_round(c):
-            r, (zb, zc, yb, yc), x_p, yb_p, yc_p, sat_p, ok_p = c
-            sat, sat_sign = saturated(zc, yc)
-            sc_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(d * zb)), jnp.max(jnp.abs(u_f), initial=0.0))
-            x_r, yb_r, yc_r, ok_r = _polish(q, ops, zb, zc, yb, yc, lbs_, ubs_, ls_, us_, sat, sat_sign,
-                                            mu if soft else 0.0, settings.ipm_rows, tol, sc_p, sc_d)
-            take = ok_r & ~ok_p
-            x_p = jnp.where(take, jnp.clip(x_r, lb_, ub_), x_p)
-            yb_p, yc_p = jnp.where(take, yb_r, yb_p), jnp.where(take, yc_r, yc_p)
-            sat_p = jnp.where(take, sat, sat_p)
-            xs_r = x_r / d
-            return r + 1, (xs_r, Cs @ xs_r, yb_r * d, yc_r / e), x_p, yb_p, yc_p, sat_p, ok_p | ok_r
-
-        sat0, _ = saturated(Cs @ xs, yc)
-        c = (jnp.array(0, jnp.int32), (xs, Cs @ xs, yb, yc), jnp.clip(d * xs, lb_, ub_), yb / d, yc * e, sat0,
-             jnp.array(False))
-        if settings.early_exit:
-            c = jax.lax.while_loop(lambda c: ~c[-1] & (c[0] < settings.polish_rounds), one_round, c)
-        else:
-            for _ in range(settings.polish_rounds):
-                c = one_round(c)
-        _, _, x_f, yb_f, yc_f, sat_i, ok_r = c
-        ok_f = ok_r  # the interior point's residual test alone can pass points 1e-3 off (docs/solver.md)
-        if soft:
-            cert_f = jnp.array(False)
-        else:  # Farkas: y = z / |z| >= 0 with G'y ~ 0 and h'y < 0 proves G x <= h empty
-            h = jnp.concatenate([ubs_, -lbs_, jnp.where(jnp.isfinite(us_), us_, 0.0),
-                                 jnp.where(jnp.isfinite(ls_), -ls_, 0.0)])
-            y = z / jnp.maximum(jnp.max(z), jnp.finfo(dtype).tiny)
-            Gty = y[:n] - y[n:2 * n] + Cs.T @ (y[2 * n:2 * n + m] - y[2 * n + m:])
-            cert_f = ~ok_f & (jnp.max(jnp.abs(Gty)) <= 1e-6) & (h @ y < -1e-6)
-        return x_f, yb_f, yc_f, sat_i, ok_r, ok_f, cert_f
-
-    fallback_in = (f, l, u, lb, ub, jnp.arange(m))
-
-    if warm is None and not ops_given and settings.cold_ipm:
-        x, y_b, y_c, sat, ok_p, converged, cert_i = fallback(fallback_in)
-        iters_run = jnp.array(0, jnp.int32)
-        used = jnp.array(True)
-        dyb = dyc = None
+    c = (jnp.array(0, jnp.int32), (state.zb, state.zc, state.yb, state.yc), x_a, yb_a, yc_a, jnp.array(False))
+    if settings.early_exit:
+        c = jax.lax.while_loop(lambda c: ~c[5] & (c[0] < settings.polish_rounds), one_round, c)
     else:
-        # ADMM in chunks of polish_every iterations with a polish after each; the first accepted
-        # polish is kept. early_exit stops there (a while loop: forward-mode differentiable only);
-        # otherwise every chunk runs (a fixed schedule, reverse-mode differentiable).
-        chunk = settings.polish_every if (settings.polish and settings.polish_every) else iters
-        n_chunks = -(-iters // chunk)
-        if budget is not None:
-            if not settings.early_exit:
-                raise ValueError("a traced budget needs early_exit=True (the fixed schedule is static)")
-            chunk = settings.polish_every if (settings.polish and settings.polish_every) else settings.iters
-            n_chunks = 2  # anything > 1: the while loop below, bounded by the budget
+        for _ in range(settings.polish_rounds):
+            c = one_round(c)
+    return c[2:5], c[5]
 
-        def run_chunk(c):
-            state, best, ok, it = c
-            state = admm(state, chunk)
-            if settings.polish:
-                sol, ok_r = polish(state)
-                take = ok_r & ~ok
-                best = jax.tree.map(lambda a, b: jnp.where(take, a, b), sol, best)
-                ok = ok | ok_r
-            return state, best, ok, it + chunk
 
-        c0 = (init, (jnp.zeros(n, dtype), jnp.zeros(n, dtype), jnp.zeros(m, dtype)), jnp.array(False),
-              jnp.array(0, jnp.int32))
-        if settings.early_exit and n_chunks > 1:
-            limit = n_chunks * chunk if budget is None else -(-budget // chunk) * chunk
-            c = jax.lax.while_loop(lambda c: ~c[2] & (c[3] < limit), run_chunk, c0)
+def _residuals(sp: Scaled, x, y_b, y_c, sat):
+    """(primal residual of the box and the rows not paid for, dual residual, max row violation)."""
+    H, f, C, l, u, lb, ub = sp.qp
+    Cx = _cx(sp.ops, x)
+    viol_rows = _row_violation(Cx, l, u)
+    box = jnp.max(jnp.maximum(jnp.maximum(lb - x, x - ub), 0.0))
+    prim = jnp.maximum(box, jnp.max(jnp.where(sat, 0.0, viol_rows), initial=0.0))
+    dual = jnp.max(jnp.abs(H @ x + f + y_b + _ctx(sp.ops, y_c)))
+    return prim, dual, jnp.max(viol_rows, initial=0.0)
+
+
+def _fallback(sp: Scaled, settings: Settings, inp) -> Outcome:
+    """The interior point from scratch, then the dense polish on the active set it identifies.
+    ``inp``: the traced data it reads, (f, l, u, lb, ub, row indices), passed in so that a while loop's
+    barrier can tie them to its carry (XLA would otherwise hoist the loop-invariant body and run it always)."""
+    H, C = sp.qp.H, sp.qp.C
+    ops = sp.ops
+    d, e = ops.d, ops.e
+    n, m, dtype = sp.fs.shape[0], sp.ls.shape[0], sp.fs.dtype
+    soft = sp.mus is not None
+    mu = settings.penalty
+    f_, l_, u_, lb_, ub_, idx = inp
+    Cd = C if ops.rows is None else ops.rows(idx)  # the dense C only here (structured callers)
+    q = QP(H, f_, Cd, l_, u_, lb_, ub_)
+    Hs, Cs = d[:, None] * H * d[None, :], e[:, None] * Cd * d[None, :]
+    fs_, ls_, us_, lbs_, ubs_ = d * f_, e * l_, e * u_, lb_ / d, ub_ / d
+    mu_o = mu if soft else _HARD_PENALTY[jnp.dtype(dtype) == jnp.float64] * (1.0 + jnp.max(jnp.abs(f_)))
+    xs, z, _, t, w = _ipm(Hs, fs_, Cs, ls_, us_, lbs_, ubs_, mu_o / e, settings.ipm_iters, settings.early_exit)
+    yb, yc = z[:n] - z[n:2 * n], z[2 * n:2 * n + m] - z[2 * n + m:]
+    mus_ = mu_o / e
+    u_f = jnp.where(jnp.isfinite(u_), u_, 0.0)
+    sc_d = 1.0 + jnp.max(jnp.abs(f_))
+
+    def saturated(zc, yc):
+        """Rows paid for: the primal-dual active-set rule for the l1 penalty's prox (ADMM's
+        ``prox_rows`` with unit step): v = Cx + y beyond its bound by at least the penalty."""
+        if not soft:  # hard rows: nothing is paid for; a row the penalty point misses is a violation
+            return jnp.zeros(m, bool), jnp.zeros(m, dtype)
+        v = zc + yc
+        hi = jnp.isfinite(us_) & (v - jnp.where(jnp.isfinite(us_), us_, 0.0) >= mus_)
+        lo = jnp.isfinite(ls_) & (jnp.where(jnp.isfinite(ls_), ls_, 0.0) - v >= mus_) & ~hi
+        return hi | lo, jnp.where(hi, 1.0, jnp.where(lo, -1.0, 0.0))
+
+    def one_round(c):
+        r, (zb, zc, yb, yc), x_p, yb_p, yc_p, sat_p, ok_p = c
+        sat, sat_sign = saturated(zc, yc)
+        sc_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(d * zb)), jnp.max(jnp.abs(u_f), initial=0.0))
+        x_r, yb_r, yc_r, ok_r = _polish(q, ops, Point(zb, zc, yb, yc, lbs_, ubs_, ls_, us_, sat, sat_sign),
+                                        mu if soft else 0.0, settings.ipm_rows, Accuracy(sp.tol, sc_p, sc_d))
+        take = ok_r & ~ok_p
+        x_p = jnp.where(take, jnp.clip(x_r, lb_, ub_), x_p)
+        yb_p, yc_p = jnp.where(take, yb_r, yb_p), jnp.where(take, yc_r, yc_p)
+        sat_p = jnp.where(take, sat, sat_p)
+        xs_r = x_r / d
+        return r + 1, (xs_r, Cs @ xs_r, yb_r * d, yc_r / e), x_p, yb_p, yc_p, sat_p, ok_p | ok_r
+
+    sat0, _ = saturated(Cs @ xs, yc)
+    c = (jnp.array(0, jnp.int32), (xs, Cs @ xs, yb, yc), jnp.clip(d * xs, lb_, ub_), yb / d, yc * e, sat0,
+         jnp.array(False))
+    if settings.early_exit:
+        c = jax.lax.while_loop(lambda c: ~c[-1] & (c[0] < settings.polish_rounds), one_round, c)
+    else:
+        for _ in range(settings.polish_rounds):
+            c = one_round(c)
+    _, _, x_f, yb_f, yc_f, sat_i, ok_r = c
+    ok_f = ok_r  # the interior point's residual test alone can pass points 1e-3 off (docs/solver.md)
+    if soft:
+        cert_f = jnp.array(False)
+    else:  # Farkas: y = z / |z| >= 0 with G'y ~ 0 and h'y < 0 proves G x <= h empty
+        h = jnp.concatenate([ubs_, -lbs_, jnp.where(jnp.isfinite(us_), us_, 0.0),
+                             jnp.where(jnp.isfinite(ls_), -ls_, 0.0)])
+        y = z / jnp.maximum(jnp.max(z), jnp.finfo(dtype).tiny)
+        Gty = y[:n] - y[n:2 * n] + Cs.T @ (y[2 * n:2 * n + m] - y[2 * n + m:])
+        cert_f = ~ok_f & (jnp.max(jnp.abs(Gty)) <= 1e-6) & (h @ y < -1e-6)
+    return Outcome(x_f, yb_f, yc_f, sat_i, ok_r, ok_f, cert_f)
+
+
+def _run_admm(sp: Scaled, settings: Settings, init: ADMMState, warm: bool, budget):
+    """ADMM in chunks of polish_every iterations with a polish after each; the first accepted
+    polish is kept. early_exit stops there (a while loop: forward-mode differentiable only);
+    otherwise every chunk runs (a fixed schedule, reverse-mode differentiable). Then the fallback for
+    the QPs no polish solved. Returns (Outcome, ADMM iterations run, fallback used, last ADMMState)."""
+    qp = sp.qp
+    n, m, dtype = sp.fs.shape[0], sp.ls.shape[0], sp.fs.dtype
+    iters = settings.iters if warm else settings.iters_cold
+    chunk = settings.polish_every if (settings.polish and settings.polish_every) else iters
+    n_chunks = -(-iters // chunk)
+    if budget is not None:
+        if not settings.early_exit:
+            raise ValueError("a traced budget needs early_exit=True (the fixed schedule is static)")
+        chunk = settings.polish_every if (settings.polish and settings.polish_every) else settings.iters
+        n_chunks = 2  # anything > 1: the while loop below, bounded by the budget
+
+    def run_chunk(c):
+        state, best, ok, it = c
+        state = _admm(sp, settings, state, chunk)
+        if settings.polish:
+            sol, ok_r = _polish_admm(sp, settings, state)
+            take = ok_r & ~ok
+            best = jax.tree.map(lambda a, b: jnp.where(take, a, b), sol, best)
+            ok = ok | ok_r
+        return state, best, ok, it + chunk
+
+    c0 = (init, (jnp.zeros(n, dtype), jnp.zeros(n, dtype), jnp.zeros(m, dtype)), jnp.array(False),
+          jnp.array(0, jnp.int32))
+    if settings.early_exit and n_chunks > 1:
+        limit = n_chunks * chunk if budget is None else -(-budget // chunk) * chunk
+        c = jax.lax.while_loop(lambda c: ~c[2] & (c[3] < limit), run_chunk, c0)
+    else:
+        c = jax.lax.fori_loop(0, n_chunks, lambda _, c: run_chunk(c), c0)
+    state, (x_p, yb_p, yc_p), ok_p, iters_run = c
+    x_a, yb_a, yc_a, sat, _, scale_p = _admm_point(sp, state)
+    prim_a, dual_a, _ = _residuals(sp, x_a, yb_a, yc_a, sat)
+    ok_a = (prim_a <= sp.tol * scale_p) & (dual_a <= sp.tol * sp.scale_d)
+    out = Outcome(jnp.where(ok_p, x_p, x_a), jnp.where(ok_p, yb_p, yb_a), jnp.where(ok_p, yc_p, yc_a), sat, ok_p,
+                  ok_p | ok_a, jnp.array(False))
+    used = jnp.array(False)
+    if settings.fallback:
+        # every QP the polish did not solve (an unpolished ADMM point may pass the residual test
+        # and still be off by more than its residuals suggest); under vmap the while loop runs
+        # its body once when any lane needs it, and not at all otherwise
+        need = ~ok_p
+        fallback_in = (qp.f, qp.l, qp.u, qp.lb, qp.ub, jnp.arange(m))
+        if settings.early_exit:
+            def body(c):
+                inp, _ = jax.lax.optimization_barrier((fallback_in, c))
+                return (*_fallback(sp, settings, inp), jnp.array(True))
+
+            res = jax.lax.while_loop(lambda c: need & ~c[-1], body, (*out, jnp.array(False)))
+            used, out = res[-1], Outcome(*res[:-1])
         else:
-            c = jax.lax.fori_loop(0, n_chunks, lambda _, c: run_chunk(c), c0)
-        state, (x_p, yb_p, yc_p), ok_p, iters_run = c
-        dyb, dyc = state[5], state[6]
-        x_a, yb_a, yc_a, sat, _, scale_p = iterate(state)
-        prim_a, dual_a, _ = residuals(x_a, yb_a, yc_a, sat)
-        ok_a = (prim_a <= tol * scale_p) & (dual_a <= tol * scale_d)
-        x = jnp.where(ok_p, x_p, x_a)
-        y_b = jnp.where(ok_p, yb_p, yb_a)
-        y_c = jnp.where(ok_p, yc_p, yc_a)
-        converged = ok_p | ok_a
-        used = jnp.array(False)
-        if settings.fallback:
-            # every QP the polish did not solve (an unpolished ADMM point may pass the residual test
-            # and still be off by more than its residuals suggest); under vmap the while loop runs
-            # its body once when any lane needs it, and not at all otherwise
-            need = ~ok_p
-            cur = (x, y_b, y_c, sat, ok_p, converged, jnp.array(False))
-            if settings.early_exit:
-                def body(c):
-                    inp, _ = jax.lax.optimization_barrier((fallback_in, c))
-                    return (*fallback(inp), jnp.array(True))
+            out = jax.tree.map(lambda a, b: jnp.where(need, a, b), _fallback(sp, settings, fallback_in), out)
+            used = need
+    return out, iters_run, used, state
 
-                out = jax.lax.while_loop(lambda c: need & ~c[-1], body, (*cur, jnp.array(False)))
-                used, out = out[-1], out[:-1]
-            else:
-                out = jax.tree.map(lambda a, b: jnp.where(need, a, b), fallback(fallback_in), cur)
-                used = need
-            x, y_b, y_c, sat, ok_p, converged, cert_i = out
-        else:
-            cert_i = jnp.array(False)
-    scale_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(x)), jnp.max(jnp.abs(u_fin), initial=0.0))
-    prim, dual, viol = residuals(x, y_b, y_c, sat)
 
-    box_empty = jnp.any(lb > ub)
+def _finish(sp: Scaled, settings: Settings, out: Outcome, iters_run, used, state: ADMMState | None) -> Result:
+    """Residuals of the answer, its status (relaxed, infeasible: the box, the interior point's Farkas
+    certificate or, hard rows, OSQP's on the ADMM's last multiplier step), and the ``Result``."""
+    qp = sp.qp
+    soft = sp.mus is not None
+    x, y_b, y_c, sat, ok_p, converged, cert_i = out
+    scale_p = 1.0 + jnp.maximum(jnp.max(jnp.abs(x)), jnp.max(jnp.abs(sp.u_fin), initial=0.0))
+    prim, dual, viol = _residuals(sp, x, y_b, y_c, sat)
+
+    box_empty = jnp.any(qp.lb > qp.ub)
     if soft:
         # some row is paid for, not met: the penalty's slope is active, or the returned point
         # misses a row by far more than the solver's accuracy (ADMM still accumulating it)
@@ -440,10 +510,11 @@ def solve(qp: QP, settings: Settings = Settings(), warm: Warm | None = None,
     else:
         relaxed = jnp.array(False)
         cert = cert_i
-    if not soft and dyb is not None:
+    if not soft and state is not None:
         # OSQP primal infeasibility certificate on the last multiplier step (scaled).
+        dyb, dyc, ls, us, lbs, ubs = state.dyb, state.dyc, sp.ls, sp.us, sp.lbs, sp.ubs
         dy_n = jnp.maximum(jnp.max(jnp.abs(dyc), initial=0.0), jnp.max(jnp.abs(dyb)))
-        At_dy = dyb + ops.cst(dyc)
+        At_dy = dyb + sp.ops.cst(dyc)
         sup = (jnp.sum(jnp.where(dyc > 0, jnp.where(jnp.isfinite(us), us * dyc, jnp.inf), 0.0))
                + jnp.sum(jnp.where(dyc < 0, jnp.where(jnp.isfinite(ls), ls * dyc, jnp.inf), 0.0))
                + jnp.sum(jnp.maximum(dyb, 0) * ubs + jnp.minimum(dyb, 0) * lbs))
@@ -475,13 +546,47 @@ def _ctx(ops: Operators, y):
     return ops.cst(y / ops.e) / ops.d
 
 
-def _guess(zb, zc, yb, yc, lbs, ubs, ls, us, sat):
+class Point(NamedTuple):
+    """A scaled primal-dual point a polish guesses its active set from (box and row z, their multipliers),
+    the scaled bounds it is read against, and the rows the penalty pays for (``sat``; ``sat_sign``: the
+    side they miss, +1 above u, -1 below l)."""
+
+    zb: jax.Array
+    zc: jax.Array
+    yb: jax.Array
+    yc: jax.Array
+    lbs: jax.Array
+    ubs: jax.Array
+    ls: jax.Array
+    us: jax.Array
+    sat: jax.Array
+    sat_sign: jax.Array
+
+
+class Accuracy(NamedTuple):
+    """The acceptance test's absolute tolerance and its primal and dual scales."""
+
+    tol: float
+    scale_p: jax.Array
+    scale_d: jax.Array
+
+
+class ActiveSet(NamedTuple):
+    """The guessed active set: box entries at lb, at ub; rows at l, at u."""
+
+    box_lo: jax.Array
+    box_hi: jax.Array
+    row_lo: jax.Array
+    row_hi: jax.Array
+
+
+def _guess(pt: Point) -> ActiveSet:
     """Active set guessed from a (scaled) primal-dual point: OSQP's polish rule."""
-    box_lo = zb - lbs < -yb
-    box_hi = (ubs - zb < yb) & ~box_lo
-    row_lo = (zc - ls < -yc) & ~sat
-    row_hi = (us - zc < yc) & ~sat & ~row_lo
-    return box_lo, box_hi, row_lo, row_hi
+    box_lo = pt.zb - pt.lbs < -pt.yb
+    box_hi = (pt.ubs - pt.zb < pt.yb) & ~box_lo
+    row_lo = (pt.zc - pt.ls < -pt.yc) & ~pt.sat
+    row_hi = (pt.us - pt.zc < pt.yc) & ~pt.sat & ~row_lo
+    return ActiveSet(box_lo, box_hi, row_lo, row_hi)
 
 
 def _compact(active, k, dtype):
@@ -493,73 +598,73 @@ def _compact(active, k, dtype):
     return idx, (jnp.arange(k) < jnp.sum(active)).astype(dtype)
 
 
-def _accept(qp, ops, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d):
-    """An active-set solution is the QP's when it is primal and dual feasible."""
+def _accept(qp: QP, ops: Operators, x_p, y_b, y_c, act: ActiveSet, pt: Point, mu, acc: Accuracy):
+    """An active-set solution (x_p, y_b, y_c) is the QP's when it is primal and dual feasible."""
     H, f, C, l, u, lb, ub = qp
     Cx = _cx(ops, x_p)
-    tp, td = tol * scale_p, tol * scale_d
+    tp, td = acc.tol * acc.scale_p, acc.tol * acc.scale_d
     box_viol = jnp.max(jnp.maximum(jnp.maximum(lb - x_p, x_p - ub), 0.0))
-    row_viol = jnp.max(jnp.where(sat, 0.0, _row_violation(Cx, l, u)), initial=0.0)
-    sat_ok = jnp.all(jnp.where(sat_sign > 0, Cx - u >= -tp, True) & jnp.where(sat_sign < 0, l - Cx >= -tp, True))
-    sign_ok = (jnp.all(jnp.where(box_lo, y_b <= td, True) & jnp.where(box_hi, y_b >= -td, True))
-               & jnp.all(jnp.where(row_lo, y_c <= td, True) & jnp.where(row_hi, y_c >= -td, True)))
+    row_viol = jnp.max(jnp.where(pt.sat, 0.0, _row_violation(Cx, l, u)), initial=0.0)
+    sat_ok = jnp.all(jnp.where(pt.sat_sign > 0, Cx - u >= -tp, True) & jnp.where(pt.sat_sign < 0, l - Cx >= -tp, True))
+    sign_ok = (jnp.all(jnp.where(act.box_lo, y_b <= td, True) & jnp.where(act.box_hi, y_b >= -td, True))
+               & jnp.all(jnp.where(act.row_lo, y_c <= td, True) & jnp.where(act.row_hi, y_c >= -td, True)))
     if mu:
         sign_ok &= jnp.all(jnp.abs(y_c) <= mu * (1 + 1e-9) + td)
     return (box_viol <= tp) & (row_viol <= tp) & sat_ok & sign_ok
 
 
-def _polish_tiers(qp, ops, args, settings: Settings, tol, scale_p, scale_d):
+def _polish_tiers(qp: QP, ops: Operators, pt: Point, mu, settings: Settings, acc: Accuracy):
     """The range-space polish, first with the small (box, rows) capacity ``polish_first``, then
     ``polish_mid``, then the full (polish_active, polish_rows) one, each only where the guessed active
     set did not fit the one before. Its Gauss-Jordan inverse costs about k^2 per step over k steps, and
     most closed-loop MPC QPs have under 8 active bounds and at most 1 active row (docs/solver.md)."""
-    def tier(a, kb, kr):
-        return _polish_range(qp, ops, *a, kb, kr, tol, scale_p, scale_d)  # x, y_box, y_c, ok, fits
+    def tier(p, kb, kr):
+        return _polish_range(qp, ops, p, mu, kb, kr, acc)  # x, y_box, y_c, ok, fits
 
     tiers = [t for t in (settings.polish_first, settings.polish_mid) if t is not None]
     tiers.append((settings.polish_active, settings.polish_rows))
-    out = tier(args, *tiers[0])
+    out = tier(pt, *tiers[0])
     for t in tiers[1:]:
-        out = _escalate(out, args, lambda a, t=t: tier(a, *t), settings.early_exit)
+        out = _escalate(out, pt, lambda p, t=t: tier(p, *t), settings.early_exit)
     return out[:4]
 
 
-def _escalate(out, args, fn, early_exit):
-    """out (x, y_box, y_c, ok, fits) replaced by fn(args) where its active set did not fit. early_exit:
+def _escalate(out, pt: Point, fn, early_exit):
+    """out (x, y_box, y_c, ok, fits) replaced by fn(pt) where its active set did not fit. early_exit:
     a while loop run at most once (under vmap: once, masked, when any lane needs it); otherwise fn
     always runs and is selected where needed."""
     if not early_exit:
-        return jax.tree.map(lambda a, b: jnp.where(out[4], a, b), tuple(out), tuple(fn(args)))
+        return jax.tree.map(lambda a, b: jnp.where(out[4], a, b), tuple(out), tuple(fn(pt)))
 
     def body(c):
         # the barrier ties the inputs to the carry: XLA would otherwise hoist the loop-invariant
         # body out of the loop and run it always
-        a, _ = jax.lax.optimization_barrier((args[:-1], c))  # args[-1]: mu, static
-        return (*fn((*a, args[-1])), jnp.array(True))
+        p, _ = jax.lax.optimization_barrier((pt, c))
+        return (*fn(p), jnp.array(True))
 
     return jax.lax.while_loop(lambda c: ~c[5], body, (*out, out[4]))[:5]
 
 
-def _polish_range(qp, ops, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, kb, kr, tol, scale_p, scale_d):
+def _polish_range(qp: QP, ops: Operators, pt: Point, mu, kb: int, kr: int, acc: Accuracy):
     """Range-space solve on the guessed active set with a known H^-1. Equality rows: the kb most
     likely active box entries and kr general rows; the Schur complement A H^-1 A' is a gather of
-    H^-1 for the box part, so its cost is in the (few) general rows."""
+    H^-1 for the box part, so its cost is in the (few) general rows. Returns x, y_box, y_c, ok, fits."""
     H, f, C, l, u, lb, ub = qp
     hinv = ops.hinv
     n, m = f.shape[0], C.shape[0]
     dtype = f.dtype
     kb, kr = min(kb, n), min(kr, m)
-    box_lo, box_hi, row_lo, row_hi = _guess(zb, zc, yb, yc, lbs, ubs, ls, us, sat)
-    box, row = box_lo | box_hi, row_lo | row_hi
+    act = _guess(pt)
+    box, row = act.box_lo | act.box_hi, act.row_lo | act.row_hi
 
     iB, eB = _compact(box, kb, dtype)
     iR, eR = _compact(row, kr, dtype)
-    f_p = f + _ctx(ops, sat_sign * mu)  # saturated rows: the penalty's slope
+    f_p = f + _ctx(ops, pt.sat_sign * mu)  # saturated rows: the penalty's slope
     Hf = hinv @ f_p
     CR = (C[iR] if ops.rows is None else ops.rows(iR)) * eR[:, None]
     HCt = hinv @ CR.T  # (n, kr)
-    bB = eB * jnp.where(box_lo[iB], lb[iB], ub[iB])
-    bR = eR * jnp.where(row_lo[iR], jnp.where(jnp.isfinite(l[iR]), l[iR], 0.0),
+    bB = eB * jnp.where(act.box_lo[iB], lb[iB], ub[iB])
+    bR = eR * jnp.where(act.row_lo[iR], jnp.where(jnp.isfinite(l[iR]), l[iR], 0.0),
                         jnp.where(jnp.isfinite(u[iR]), u[iR], 0.0))
     S_BB = hinv[iB][:, iB] * (eB[:, None] * eB[None, :])
     S_BR = HCt[iB] * eB[:, None]
@@ -589,32 +694,32 @@ def _polish_range(qp, ops, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, 
         x_p = x_p + Hr - hinv @ apply_At(dlam)
     lB, lR = lam[:kb] * eB, lam[kb:] * eR
     y_b = jnp.zeros(n, dtype).at[iB].add(lB)
-    y_c = jnp.zeros(m, dtype).at[iR].add(lR) + sat_sign * mu
+    y_c = jnp.zeros(m, dtype).at[iR].add(lR) + pt.sat_sign * mu
     fits = (jnp.sum(box) <= kb) & (jnp.sum(row) <= kr)
-    ok = (_accept(qp, ops, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d)
-          & fits & jnp.all(jnp.isfinite(lam)))
+    ok = _accept(qp, ops, x_p, y_b, y_c, act, pt, mu, acc) & fits & jnp.all(jnp.isfinite(lam))
     return x_p, y_b, y_c, ok, fits
 
 
-def _polish(qp, ops, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol, scale_p, scale_d):
-    """Exact solve on the active set guessed from the ADMM iterate (OSQP's rule, scaled)."""
+def _polish(qp: QP, ops: Operators, pt: Point, mu, k: int, acc: Accuracy):
+    """Exact solve on the active set guessed from the ADMM iterate (OSQP's rule, scaled), with up to
+    k general rows active: a dense (n + k) KKT inverse. Returns x (unclipped), y_box, y_c, ok."""
     H, f, C, l, u, lb, ub = qp
     n, m = f.shape[0], C.shape[0]
     dtype = f.dtype
     k = min(k, m)
-    box_lo, box_hi, row_lo, row_hi = _guess(zb, zc, yb, yc, lbs, ubs, ls, us, sat)
-    active = row_lo | row_hi
+    act = _guess(pt)
+    active = act.row_lo | act.row_hi
     n_active = jnp.sum(active)
 
-    free = (~(box_lo | box_hi)).astype(dtype)
-    xb = jnp.where(box_lo, lb, jnp.where(box_hi, ub, 0.0))
-    f_p = f + _ctx(ops, sat_sign * mu)  # saturated rows: penalty slope, eq. of the l1 term
+    free = (~(act.box_lo | act.box_hi)).astype(dtype)
+    xb = jnp.where(act.box_lo, lb, jnp.where(act.box_hi, ub, 0.0))
+    f_p = f + _ctx(ops, pt.sat_sign * mu)  # saturated rows: penalty slope, eq. of the l1 term
     Ht = free[:, None] * H * free[None, :] + jnp.diag(1.0 - free)
     rx = free * (-f_p - H @ xb) + xb
 
     if k > 0:
         idx, e_k = _compact(active, k, dtype)
-        tgt = jnp.where(row_lo[idx], jnp.where(jnp.isfinite(l[idx]), l[idx], 0.0),
+        tgt = jnp.where(act.row_lo[idx], jnp.where(jnp.isfinite(l[idx]), l[idx], 0.0),
                         jnp.where(jnp.isfinite(u[idx]), u[idx], 0.0))
         Ck = e_k[:, None] * C[idx] * free[None, :]
         rc = e_k * (tgt - C[idx] @ xb)
@@ -631,13 +736,12 @@ def _polish(qp, ops, zb, zc, yb, yc, lbs, ubs, ls, us, sat, sat_sign, mu, k, tol
     for _ in range(3):  # iterative refinement against the unregularised system
         sol = sol + Kinv @ (rhs - K_exact @ sol)
     x_p = sol[:n]
-    y_c = sat_sign * mu
+    y_c = pt.sat_sign * mu
     if k > 0:
         y_c = y_c.at[idx].add(sol[n:] * e_k)
     g = H @ x_p + f + _ctx(ops, y_c)
     y_b = -g * (1.0 - free)
-    ok = (_accept(qp, ops, x_p, y_b, y_c, box_lo, box_hi, row_lo, row_hi, sat, sat_sign, mu, tol, scale_p, scale_d)
-          & (n_active <= k) & jnp.all(jnp.isfinite(sol)))
+    ok = _accept(qp, ops, x_p, y_b, y_c, act, pt, mu, acc) & (n_active <= k) & jnp.all(jnp.isfinite(sol))
     return x_p, y_b, y_c, ok  # unclipped: the next round reads its box violations
 
 

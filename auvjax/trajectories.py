@@ -76,7 +76,18 @@ TRAJECTORIES = {"raster": RASTER, "sinusoid": SINUSOID}
 
 
 def get(name: str) -> Trajectory:
-    """A built-in trajectory by name, or the waypoint file ``name`` (a path ending in .csv)."""
+    """A built-in trajectory by name, or a waypoint file.
+
+    Args:
+        name: "raster" (eq. 64), "sinusoid" (eq. 65), or a path ending in .csv (columns t,x,y,z;
+            ``waypoints.read``).
+
+    Returns:
+        The ``Trajectory`` (a traceable t -> position).
+
+    Raises:
+        ValueError: an unknown name; ``waypoints.WaypointFileError`` for a bad file.
+    """
     if waypoints.is_file(name):
         return from_waypoints(os.path.splitext(os.path.basename(name))[0], waypoints.read(name))
     if name not in TRAJECTORIES:

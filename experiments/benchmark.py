@@ -418,6 +418,74 @@ def run_main_job(seeds, steps, device):
     return rows
 
 
+def plan(args, parts, n_dev, loop_cte):
+    """The benchmark's configurations: auvjax at each --seeds (part auvjax) and each --batch-sizes (part
+    batch), per plant and dtype; the cross-check against the loop and the ProxSuite check ride on the
+    first float64 configuration of each plant."""
+    specs = []
+    base = dict(steps=args.steps, qp_iters=args.qp_iters, repeats=args.repeats, check_seeds=args.check_seeds,
+                cpu_devices=n_dev, vector_width=args.vector_width)
+    for plant in args.plant_list:
+        for dt in args.dtype_list:
+            if "auvjax" in parts:
+                for n in args.seeds_vals:
+                    specs.append(dict(base, method="auvjax", plant=plant, dtype=dt, seeds=n,
+                                      batch_size=args.batch_size))
+            if "batch" in parts:
+                for b in args.batch_vals:
+                    specs.append(dict(base, method="auvjax_batch_sweep", plant=plant, dtype=dt,
+                                      seeds=max(b, args.sweep_seeds), batch_size=b))
+    seen = set()
+    for sp in specs:
+        if sp["dtype"] == "float64" and sp["plant"] not in seen:
+            seen.add(sp["plant"])
+            sp["loop_cte"] = {sp["plant"]: loop_cte[sp["plant"]]} if sp["plant"] in loop_cte else None
+            sp["check_batch"] = args.check_batch if "check" in parts else 0
+    return specs
+
+
+def result_rows(res, loop_sps):
+    """benchmark.csv rows of one configuration's result: its own, with its ratio to the loop, and the
+    stand-alone ProxSuite check's when it ran one."""
+    r, ex = res["row"], res["extra"]
+    r["speedup_vs_loop"] = r["seeds_per_s"] / loop_sps[r["plant"]] if r["plant"] in loop_sps else float("nan")
+    rows = [r]
+    if "check" in ex:
+        c = ex["check"]
+        rows.append(dict(method="proxsuite_check", plant=r["plant"], dtype="float64", seeds=c["seeds"],
+                         batch_size=c["seeds"], qp_iters=float("nan"), wall_s=c["wall_s"], compile_s=float("nan"),
+                         seeds_per_s=c["seeds"] / c["wall_s"], speedup_vs_loop=float("nan"),
+                         qp_max_err=c["max_err"], peak_rss_mib=r["peak_rss_mib"]))
+    print(f"{r['method']:>18} {r['plant']:>9} {r['dtype']} seeds={r['seeds']} batch={r['batch_size']}: "
+          f"{r['seeds_per_s']:.3g} seeds/s, compile {r['compile_s']:.1f} s, qp_max_err {r['qp_max_err']:.1e}",
+          flush=True)
+    return rows
+
+
+def report(args, df, extras):
+    """The table, the cross-checks, the main job's check overhead and the roofline figures."""
+    import pandas as pd
+
+    pd.set_option("display.width", 200)
+    print()
+    print(df.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
+    lc = [c["loop_vs_auvjax_cte"] for c in extras["configs"] if "loop_vs_auvjax_cte" in c]
+    if lc:
+        print(f"\nloop vs auvjax cross-track error, largest difference: {max(lc):.2e} m")
+    for c in extras["configs"]:
+        if "check" in c:
+            ck = c["check"]
+            print(f"ProxSuite check of every QP of {ck['seeds']} {c['plant']} seeds: {ck['qps']} QPs, "
+                  f"{ck['qps_per_s']:.0f} QPs/s, max err {ck['max_err']:.1e}")
+    if "main_overhead_ratio" in extras:
+        print(f"monte_carlo.py --check all / --check none: {extras['main_overhead_ratio']:.2f}x wall")
+    for dt, r in extras.get("roofline", {}).items():
+        print(f"roofline {dt}: GEMM (S={r['width']}, 60) x (60, 60) {r['gemm_gflops']:.1f} GFLOP/s; ADMM iteration "
+              f"{r['admm_gflops']:.2f} GFLOP/s = {100 * r['fraction']:.1f} % ({r['admm_us_per_qp_iter']:.2f} us per "
+              f"QP iteration, {FLOPS_ITER} flops)")
+    print(f"device {extras['device']}; total {extras['total_wall_s']:.0f} s; outputs in {args.out}/")
+
+
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -448,45 +516,14 @@ def main(argv=None):
         rates = ", ".join(f"{r['plant']} {r['seeds_per_s']:.3g} seeds/s" for r in lrows)
         print(f"loop: {rates}", flush=True)
 
-    specs = []
-    n_dev = len(jax.local_devices()) if args.device == "cpu" else 1
-    base = dict(steps=args.steps, qp_iters=args.qp_iters, repeats=args.repeats, check_seeds=args.check_seeds,
-                cpu_devices=n_dev, vector_width=args.vector_width)
-    for plant in args.plant_list:
-        for dt in args.dtype_list:
-            if "auvjax" in parts:
-                for n in args.seeds_vals:
-                    specs.append(dict(base, method="auvjax", plant=plant, dtype=dt, seeds=n,
-                                      batch_size=args.batch_size))
-            if "batch" in parts:
-                for b in args.batch_vals:
-                    specs.append(dict(base, method="auvjax_batch_sweep", plant=plant, dtype=dt,
-                                      seeds=max(b, args.sweep_seeds), batch_size=b))
-    # the cross-check against the loop and the stand-alone ProxSuite check ride on one float64 config per plant
-    seen = set()
-    for sp in specs:
-        if sp["dtype"] == "float64" and sp["plant"] not in seen:
-            seen.add(sp["plant"])
-            sp["loop_cte"] = {sp["plant"]: loop_cte[sp["plant"]]} if sp["plant"] in loop_cte else None
-            sp["check_batch"] = args.check_batch if "check" in parts else 0
+    specs = plan(args, parts, len(jax.local_devices()) if args.device == "cpu" else 1, loop_cte)
     extras["configs"] = []
     for sp in specs:
         res = run_config(sp) if args.in_process else _run_worker_subprocess(sp, args.device)
-        r = res["row"]
-        r["speedup_vs_loop"] = r["seeds_per_s"] / loop_sps[r["plant"]] if r["plant"] in loop_sps else float("nan")
-        rows.append(r)
-        ex = res["extra"]
+        rows += result_rows(res, loop_sps)
+        r, ex = res["row"], res["extra"]
         extras["configs"].append(dict(method=r["method"], plant=r["plant"], dtype=r["dtype"], seeds=r["seeds"],
-                                      batch_size=r["batch_size"], **{k: v for k, v in ex.items()}))
-        if "check" in ex:
-            c = ex["check"]
-            rows.append(dict(method="proxsuite_check", plant=r["plant"], dtype="float64", seeds=c["seeds"],
-                             batch_size=c["seeds"], qp_iters=float("nan"), wall_s=c["wall_s"], compile_s=float("nan"),
-                             seeds_per_s=c["seeds"] / c["wall_s"], speedup_vs_loop=float("nan"),
-                             qp_max_err=c["max_err"], peak_rss_mib=r["peak_rss_mib"]))
-        print(f"{r['method']:>18} {r['plant']:>9} {r['dtype']} seeds={r['seeds']} batch={r['batch_size']}: "
-              f"{r['seeds_per_s']:.3g} seeds/s, compile {r['compile_s']:.1f} s, qp_max_err {r['qp_max_err']:.1e}",
-              flush=True)
+                                      batch_size=r["batch_size"], **ex))
     if "main" in parts:
         mj = run_main_job(args.main_seeds, args.steps, args.device)
         rows += [mj["all"], mj["none"]]
@@ -503,24 +540,7 @@ def main(argv=None):
     io.write_json(extras, os.path.join(args.out, "benchmark.json"))
     plots.benchmark(df, os.path.join(args.out, "benchmark.png"))
 
-    pd.set_option("display.width", 200)
-    print()
-    print(df.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
-    lc = [c["loop_vs_auvjax_cte"] for c in extras["configs"] if "loop_vs_auvjax_cte" in c]
-    if lc:
-        print(f"\nloop vs auvjax cross-track error, largest difference: {max(lc):.2e} m")
-    for c in extras["configs"]:
-        if "check" in c:
-            ck = c["check"]
-            print(f"ProxSuite check of every QP of {ck['seeds']} {c['plant']} seeds: {ck['qps']} QPs, "
-                  f"{ck['qps_per_s']:.0f} QPs/s, max err {ck['max_err']:.1e}")
-    if "main_overhead_ratio" in extras:
-        print(f"monte_carlo.py --check all / --check none: {extras['main_overhead_ratio']:.2f}x wall")
-    for dt, r in extras.get("roofline", {}).items():
-        print(f"roofline {dt}: GEMM (S={r['width']}, 60) x (60, 60) {r['gemm_gflops']:.1f} GFLOP/s; ADMM iteration "
-              f"{r['admm_gflops']:.2f} GFLOP/s = {100 * r['fraction']:.1f} % ({r['admm_us_per_qp_iter']:.2f} us per "
-              f"QP iteration, {FLOPS_ITER} flops)")
-    print(f"device {extras['device']}; total {extras['total_wall_s']:.0f} s; outputs in {args.out}/")
+    report(args, df, extras)
     return 0
 
 

@@ -85,165 +85,204 @@ def timed(fn, repeats):
     return out, float(np.median(times)), first
 
 
-def main(argv=None):
-    args = parse_args(argv)
-    cli.fuse_small_loops()
-    import jax
+class Bench:
+    """The corpus in every form the solvers take, and the rows of the table (``record``)."""
 
-    jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-    import numpy as np
-    import pandas as pd
+    def __init__(self, path, repeats):
+        import numpy as np
 
-    from auvjax import closedloop, corpus, io, mpc, qp, structure
-    from auvjax.params import PAPER_MPC
+        from auvjax import closedloop, corpus
 
-    c = corpus.load(args.corpus)
-    Q = corpus.qps(c)
-    A = [np.asarray(a) for a in Q]
-    x_ref, relaxed = c["x_ref"], c["relaxed"]
-    B, n = x_ref.shape
-    S = closedloop.MPC_QP
-    mu = S.penalty
-    rows = []
+        c = corpus.load(path)
+        self.Q = corpus.qps(c)
+        self.A = [np.asarray(a) for a in self.Q]
+        self.states, self.x_ref, self.relaxed = c["s"], c["x_ref"], c["relaxed"]
+        self.B, self.n = self.x_ref.shape
+        self.feas = np.flatnonzero(~self.relaxed)
+        self.settings = closedloop.MPC_QP
+        self.E = [elastic(*(a[i] for a in self.A), self.settings.penalty) for i in range(self.B)]  # penalty QPs
+        self.repeats, self.rows = repeats, []
 
-    def record(solver, subset, x, seconds, first, flagged=None, note="", stride=1):
-        idx = (np.flatnonzero(~relaxed) if subset == "feasible" else np.arange(B))[::stride]
-        err = np.max(np.abs(np.asarray(x)[:, :n] - x_ref[idx]), axis=1)
+    def hard(self, i, big=1e20):
+        """QP i with its rows hard and its box as rows: (H, f, A, lo, hi)."""
+        import numpy as np
+
+        H, f, C, l, u, lb, ub = (a[i] for a in self.A)
+        return H, f, np.vstack([C, np.eye(self.n)]), np.concatenate([np.clip(l, -big, big), lb]), \
+            np.concatenate([np.clip(u, -big, big), ub])
+
+    def sets(self):
+        """(name, problems (H, f, A, lo, hi)): the penalty problems of every QP, the hard feasible ones."""
+        return (("all", self.E), ("feasible", [self.hard(i) for i in self.feas]))
+
+    def record(self, solver, subset, x, seconds, first, flagged=None, note="", stride=1):
+        import numpy as np
+
+        idx = (self.feas if subset == "feasible" else np.arange(self.B))[::stride]
+        err = np.max(np.abs(np.asarray(x)[:, :self.n] - self.x_ref[idx]), axis=1)
         row = dict(solver=solver, set=subset, n_qps=idx.size, qps_per_s=idx.size / seconds, first_call_s=first,
                    max_err=float(err.max()), n_over_tol=int((err > TOL).sum()),
                    n_reported_unconverged=None if flagged is None else int(np.sum(~np.asarray(flagged))),
                    n_converged_but_off=None if flagged is None else int(np.sum(np.asarray(flagged) & (err > TOL))),
                    note=note)
-        rows.append(row)
+        self.rows.append(row)
         print(f"{solver:18s} {subset:8s} {row['qps_per_s']:8.0f} QPs/s  max err {row['max_err']:.1e}  "
               f"over 1e-6: {row['n_over_tol']:3d}  {note}", flush=True)
 
-    # auvjax: the product's problem as it is (rows softened inside the solver)
-    def ours(structured, warm):
+
+def bench_auvjax(b, solvers):
+    """auvjax on the product's problem as it is (rows softened inside the solver): generic cold and warm,
+    structured cold and warm."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from auvjax import mpc, qp, structure
+    from auvjax.params import PAPER_MPC
+
+    S, Q, states, feas = b.settings, b.Q, jnp.asarray(b.states), b.feas
+
+    def ours(structured):
         def one(a):
             q, s, w = a
             return qp.solve(q, S, w, structure.operators(PAPER_MPC, s, S) if structured else None)
 
         return jax.jit(lambda q, s, w: jax.lax.map(one, (q, s, w), batch_size=16))
 
-    states = jnp.asarray(c["s"])
-    feas = np.flatnonzero(~relaxed)
-    cold_fn = ours(False, False)
-    if {"auvjax", "auvjax_warm"} & set(args.solvers):
-        r, sec, first = timed(lambda: jax.block_until_ready(cold_fn(Q, states, None)), args.repeats)
-        if "auvjax" in args.solvers:
-            record("auvjax", "all", r.x, sec, first, r.converged, "generic, cold (interior point + polish)")
+    if {"auvjax", "auvjax_warm"} & set(solvers):
+        cold_fn = ours(False)
+        r, sec, first = timed(lambda: jax.block_until_ready(cold_fn(Q, states, None)), b.repeats)
+        if "auvjax" in solvers:
+            b.record("auvjax", "all", r.x, sec, first, r.converged, "generic, cold (interior point + polish)")
             fq = jax.tree.map(lambda a: a[feas], Q)
-            rf, sec, first = timed(lambda: jax.block_until_ready(cold_fn(fq, states[feas], None)), args.repeats)
-            record("auvjax", "feasible", rf.x, sec, first, rf.converged, "generic, cold (interior point + polish)")
-        if "auvjax_warm" in args.solvers:
+            rf, sec, first = timed(lambda: jax.block_until_ready(cold_fn(fq, states[feas], None)), b.repeats)
+            b.record("auvjax", "feasible", rf.x, sec, first, rf.converged, "generic, cold (interior point + polish)")
+        if "auvjax_warm" in solvers:
             W = jax.vmap(lambda x, yb, yc: mpc.shift(PAPER_MPC, qp.Warm(x, yb, yc)))(r.x, r.y_box, r.y_c)
-            fn = ours(False, True)
-            r2, sec, first = timed(lambda: jax.block_until_ready(fn(Q, states, W)), args.repeats)
-            record("auvjax_warm", "all", r2.x, sec, first, r2.converged,
-                   f"generic, warm (shifted solution; ADMM + polish, fallback on {int(np.sum(r2.fallback))})")
-            fs = ours(True, True)
-            r3, sec, first = timed(lambda: jax.block_until_ready(fs(Q, states, W)), args.repeats)
-            record("auvjax_warm", "all", r3.x, sec, first, r3.converged,
-                   f"structured, warm (the closed loop's path; fallback on {int(np.sum(r3.fallback))})")
-    if "auvjax_structured" in args.solvers:
-        fn = ours(True, False)
-        r, sec, first = timed(lambda: jax.block_until_ready(fn(Q, states, None)), args.repeats)
-        record("auvjax_structured", "all", r.x, sec, first, r.converged,
-               f"structured operators, cold (fallback on {int(np.sum(r.fallback))})")
+            fn = ours(False)
+            r2, sec, first = timed(lambda: jax.block_until_ready(fn(Q, states, W)), b.repeats)
+            b.record("auvjax_warm", "all", r2.x, sec, first, r2.converged,
+                     f"generic, warm (shifted solution; ADMM + polish, fallback on {int(np.sum(r2.fallback))})")
+            fs = ours(True)
+            r3, sec, first = timed(lambda: jax.block_until_ready(fs(Q, states, W)), b.repeats)
+            b.record("auvjax_warm", "all", r3.x, sec, first, r3.converged,
+                     f"structured, warm (the closed loop's path; fallback on {int(np.sum(r3.fallback))})")
+    if "auvjax_structured" in solvers:
+        fn = ours(True)
+        r, sec, first = timed(lambda: jax.block_until_ready(fn(Q, states, None)), b.repeats)
+        b.record("auvjax_structured", "all", r.x, sec, first, r.converged,
+                 f"structured operators, cold (fallback on {int(np.sum(r.fallback))})")
 
-    E = [elastic(*(a[i] for a in A), mu) for i in range(B)]
 
-    def hard(i, big=1e20):
-        H, f, C, l, u, lb, ub = (a[i] for a in A)
-        return H, f, np.vstack([C, np.eye(n)]), np.concatenate([np.clip(l, -big, big), lb]), \
-            np.concatenate([np.clip(u, -big, big), ub])
+def bench_qpax(b):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import qpax
 
-    if "qpax" in args.solvers:
-        import qpax
+    def as_gh(P, q, Am, lo, hi, big=1e19):  # lo <= Ax <= hi as G x <= h, the infinite sides dropped
+        G = np.vstack([Am, -Am])
+        h = np.concatenate([hi, -lo])
+        keep = np.abs(h) < big
+        return P, q, G[keep], h[keep]
 
-        def as_gh(P, q, Am, lo, hi, big=1e19):  # lo <= Ax <= hi as G x <= h, the infinite sides dropped
-            G = np.vstack([Am, -Am])
-            h = np.concatenate([hi, -lo])
-            keep = np.abs(h) < big
-            return P, q, G[keep], h[keep]
+    for subset, probs in b.sets():
+        gh = [as_gh(*p) for p in probs]
+        sizes = {g[2].shape for g in gh}
+        if len(sizes) != 1:  # pad rows to one shape (0 x <= 1: inactive)
+            p_max = max(s[0] for s in sizes)
+            gh = [(P, q, np.vstack([G, np.zeros((p_max - G.shape[0], G.shape[1]))]),
+                   np.concatenate([h, np.ones(p_max - h.size)])) for P, q, G, h in gh]
+        P, q, G, h = (jnp.asarray(np.stack(a)) for a in zip(*gh))
+        Aeq, beq = jnp.zeros((len(gh), 0, P.shape[1])), jnp.zeros((len(gh), 0))
+        fn = jax.jit(jax.vmap(lambda P, q, A_, b_, G, h: qpax.solve_qp(P, q, A_, b_, G, h, solver_tol=1e-9,
+                                                                        max_iter=50)))
+        out, sec, first = timed(lambda: jax.block_until_ready(fn(P, q, Aeq, beq, G, h)), b.repeats)
+        b.record("qpax", subset, out[0], sec, first, out[4], "solver_tol 1e-9, max_iter 50, vmapped")
 
-        for subset in ("all", "feasible"):
-            if subset == "all":
-                gh = [as_gh(*p) for p in E]
-            else:
-                gh = [as_gh(A[0][i], A[1][i], *hard(i)[2:]) for i in feas]
-            sizes = {g[2].shape for g in gh}
-            if len(sizes) != 1:  # pad rows to one shape (0 x <= 1: inactive)
-                p_max = max(s[0] for s in sizes)
-                gh = [(P, q, np.vstack([G, np.zeros((p_max - G.shape[0], G.shape[1]))]),
-                       np.concatenate([h, np.ones(p_max - h.size)])) for P, q, G, h in gh]
-            P, q, G, h = (jnp.asarray(np.stack(a)) for a in zip(*gh))
-            Aeq, beq = jnp.zeros((len(gh), 0, P.shape[1])), jnp.zeros((len(gh), 0))
-            fn = jax.jit(jax.vmap(lambda P, q, A_, b, G, h: qpax.solve_qp(P, q, A_, b, G, h, solver_tol=1e-9,
-                                                                           max_iter=50)))
-            out, sec, first = timed(lambda: jax.block_until_ready(fn(P, q, Aeq, beq, G, h)), args.repeats)
-            record("qpax", subset, out[0], sec, first, out[4], "solver_tol 1e-9, max_iter 50, vmapped")
 
-    if "jaxopt" in args.solvers:
-        import jaxopt
+def bench_jaxopt(b):
+    import jax
+    import jax.numpy as jnp
+    import jaxopt
+    import numpy as np
 
-        # every 8th QP: BoxOSQP runs its full iteration budget on most of them (slow)
-        for subset, probs in (("all", E), ("feasible", [(A[0][i], A[1][i], *hard(i)[2:]) for i in feas])):
-            P, q, Am, lo, hi = (jnp.asarray(np.stack(a[::JAXOPT_STRIDE])) for a in zip(*probs))
-            solver = jaxopt.BoxOSQP(tol=1e-8, maxiter=4000, eq_qp_solve="lu", jit=True)
-            fn = jax.jit(jax.vmap(lambda P, q, Am, lo, hi: solver.run(params_obj=(P, q), params_eq=Am,
-                                                                      params_ineq=(lo, hi))))
-            out, sec, first = timed(lambda: jax.block_until_ready(fn(P, q, Am, lo, hi)), args.repeats)
-            conv = np.asarray(out.state.status) == 1  # BoxOSQP.SOLVED
-            record("jaxopt", subset, out.params.primal[0], sec, first, conv,
-                   f"BoxOSQP tol 1e-8, maxiter 4000, LU, vmapped; every {JAXOPT_STRIDE}th QP", JAXOPT_STRIDE)
+    # every 8th QP: BoxOSQP runs its full iteration budget on most of them (slow)
+    for subset, probs in b.sets():
+        P, q, Am, lo, hi = (jnp.asarray(np.stack(a[::JAXOPT_STRIDE])) for a in zip(*probs))
+        solver = jaxopt.BoxOSQP(tol=1e-8, maxiter=4000, eq_qp_solve="lu", jit=True)
+        fn = jax.jit(jax.vmap(lambda P, q, Am, lo, hi: solver.run(params_obj=(P, q), params_eq=Am,
+                                                                  params_ineq=(lo, hi))))
+        out, sec, first = timed(lambda: jax.block_until_ready(fn(P, q, Am, lo, hi)), b.repeats)
+        conv = np.asarray(out.state.status) == 1  # BoxOSQP.SOLVED
+        b.record("jaxopt", subset, out.params.primal[0], sec, first, conv,
+                 f"BoxOSQP tol 1e-8, maxiter 4000, LU, vmapped; every {JAXOPT_STRIDE}th QP", JAXOPT_STRIDE)
 
-    if "proxsuite" in args.solvers:
-        import proxsuite
 
-        def loop(probs, eps):
-            xs, ok = [], []
-            for P, q, Am, lo, hi in probs:
-                s = proxsuite.proxqp.dense.QP(P.shape[0], 0, Am.shape[0])
-                s.settings.eps_abs, s.settings.eps_rel, s.settings.max_iter = eps, 0.0, 20000
-                # ProxSuite's default infeasibility thresholds call some of these feasible QPs infeasible
-                s.settings.eps_primal_inf = s.settings.eps_dual_inf = 1e-20
-                s.init(P, q, None, None, Am, lo, hi)
-                s.solve()
-                xs.append(np.array(s.results.x))
-                ok.append(s.results.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED)
-            return np.stack(xs), np.array(ok)
+def bench_proxsuite(b):
+    import numpy as np
+    import proxsuite
 
-        # eps 1e-11 on the feasible QPs only: on the penalty problems it runs to max_iter on many (minutes)
-        for eps, subset, probs in ((1e-9, "all", E), (1e-9, "feasible", None), (1e-11, "feasible", None)):
-            if probs is None:
-                probs = [(A[0][i], A[1][i], *hard(i)[2:]) for i in feas]
-            (x, ok), sec, first = timed(lambda: loop(probs, eps), args.repeats)
-            record("proxsuite", subset, x, sec, first, ok,
-                   f"dense, cold, eps_abs {eps:g}, infeasibility tests off, Python loop")
+    def loop(probs, eps):
+        xs, ok = [], []
+        for P, q, Am, lo, hi in probs:
+            s = proxsuite.proxqp.dense.QP(P.shape[0], 0, Am.shape[0])
+            s.settings.eps_abs, s.settings.eps_rel, s.settings.max_iter = eps, 0.0, 20000
+            # ProxSuite's default infeasibility thresholds call some of these feasible QPs infeasible
+            s.settings.eps_primal_inf = s.settings.eps_dual_inf = 1e-20
+            s.init(P, q, None, None, Am, lo, hi)
+            s.solve()
+            xs.append(np.array(s.results.x))
+            ok.append(s.results.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED)
+        return np.stack(xs), np.array(ok)
 
-    if "osqp" in args.solvers:
-        import osqp
-        import scipy.sparse as sp
+    # eps 1e-11 on the feasible QPs only: on the penalty problems it runs to max_iter on many (minutes)
+    (_, every), (_, feasible) = b.sets()
+    for eps, subset, probs in ((1e-9, "all", every), (1e-9, "feasible", feasible), (1e-11, "feasible", feasible)):
+        (x, ok), sec, first = timed(lambda: loop(probs, eps), b.repeats)
+        b.record("proxsuite", subset, x, sec, first, ok,
+                 f"dense, cold, eps_abs {eps:g}, infeasibility tests off, Python loop")
 
-        def loop(probs):
-            xs, ok = [], []
-            for P, q, Am, lo, hi in probs:
-                s = osqp.OSQP()
-                s.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(Am), lo, hi, eps_abs=1e-9, eps_rel=0.0,
-                        max_iter=20000, polishing=True, verbose=False)
-                res = s.solve(raise_error=False)
-                xs.append(np.asarray(res.x))
-                ok.append(res.info.status_val == 1)
-            return np.stack(xs), np.array(ok)
 
-        for subset, probs in (("all", E), ("feasible", [(A[0][i], A[1][i], *hard(i)[2:]) for i in feas])):
-            (x, ok), sec, first = timed(lambda: loop(probs), args.repeats)
-            record("osqp", subset, x, sec, first, ok, "cold, eps 1e-9, polished, Python loop")
+def bench_osqp(b):
+    import numpy as np
+    import osqp
+    import scipy.sparse as sp
 
-    io.write_csv(pd.DataFrame(rows), args.out)
+    def loop(probs):
+        xs, ok = [], []
+        for P, q, Am, lo, hi in probs:
+            s = osqp.OSQP()
+            s.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(Am), lo, hi, eps_abs=1e-9, eps_rel=0.0,
+                    max_iter=20000, polishing=True, verbose=False)
+            res = s.solve(raise_error=False)
+            xs.append(np.asarray(res.x))
+            ok.append(res.info.status_val == 1)
+        return np.stack(xs), np.array(ok)
+
+    for subset, probs in b.sets():
+        (x, ok), sec, first = timed(lambda: loop(probs), b.repeats)
+        b.record("osqp", subset, x, sec, first, ok, "cold, eps 1e-9, polished, Python loop")
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    cli.fuse_small_loops()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import pandas as pd
+
+    from auvjax import io
+
+    b = Bench(args.corpus, args.repeats)
+    if {"auvjax", "auvjax_warm", "auvjax_structured"} & set(args.solvers):
+        bench_auvjax(b, args.solvers)
+    for name, fn in (("qpax", bench_qpax), ("jaxopt", bench_jaxopt), ("proxsuite", bench_proxsuite),
+                     ("osqp", bench_osqp)):
+        if name in args.solvers:
+            fn(b)
+    io.write_csv(pd.DataFrame(b.rows), args.out)
     print(f"wrote {args.out}")
 
 
