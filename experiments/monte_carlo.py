@@ -97,6 +97,7 @@ def validate(a):
     return perr
 
 
+CI_METHOD = "normal approximation: mean +- 1.959964 std / sqrt(n), lost seeds excluded"
 OUTPUTS = ("per_seed.csv", "summary.csv", "cte_time.csv", "config.json", "traces.npz", "cte_time.png",
            "cte_hist.png", "paths_3d.png")
 
@@ -111,13 +112,7 @@ def main(argv=None):
                                   resume=args.resume)
     cli.use_cpu_devices(args.cpu_devices)
     commit = cli.git_commit()  # the code this run starts with (HEAD may move while it runs)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    if args.num_processes > 1:  # before any computation; CPU collectives need gloo
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
-        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
-                                   process_id=args.process_id)
+    jax = start_jax(args)
     from tqdm import tqdm
 
     from auvjax import check, disturbances, io, montecarlo, runstore
@@ -145,11 +140,10 @@ def main(argv=None):
     summary = montecarlo.summary_table(per_seed)
     qp_check = montecarlo.check_summary(st.batches, check.TOLERANCE[args.dtype])
     config = dict(options=options, param_error=dict(perr), vehicle=vehicle._asdict(), **cli.provenance(commit),
-                  n_local_devices=len(jax.local_devices()), vector_width=cfg.vector_width,
-                  wall_s=wall, first_batch_s_incl_compile=st.first_batch_s, seeds_per_s=args.seeds / wall,
+                  n_local_devices=len(jax.local_devices()), vector_width=cfg.vector_width, wall_s=wall,
+                  first_batch_s_incl_compile=st.first_batch_s, seeds_per_s=args.seeds / wall,
                   batches_resumed=st.n_loaded, n_diverged=int(per_seed.diverged.sum()),
-                  n_lost=int(per_seed.lost.sum()), qp_check=qp_check,
-                  ci_method="normal approximation: mean +- 1.959964 std / sqrt(n), lost seeds excluded")
+                  n_lost=int(per_seed.lost.sum()), qp_check=qp_check, ci_method=CI_METHOD)
     io.write_csv(per_seed, os.path.join(args.out, "per_seed.csv"))
     io.write_csv(summary, os.path.join(args.out, "summary.csv"))
     cte_time = montecarlo.cte_time_table(st.batches, sim.mpc.T) if (~per_seed.lost).any() else None
@@ -160,6 +154,18 @@ def main(argv=None):
     store.finish()
     report(args, summary, per_seed, qp_check, wall, st)
     return 0
+
+
+def start_jax(args):
+    """JAX in float64; with --num-processes > 1, jax.distributed (CPU collectives over gloo) first."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    if args.num_processes > 1:  # before any computation
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    return jax
 
 
 def write_traces_and_figures(args, cfg, dist, key, paths_s, kept, cte_time):

@@ -259,17 +259,7 @@ def main(argv=None):
                               jax.random.key(args.base_seed), args.seeds, args.batch_size, n_check, tol, store,
                               store.completed() if out_state.resume else (), progress=bar.update)
     bar.close()
-    n_qps = int(m.qp_check.n_qps.sum()) if len(m.qp_check) else 0
-    qp_check = dict(n_qps=n_qps, max_err=float(m.qp_check.max_err.max()) if n_qps else None,
-                    n_over_tolerance=int(m.qp_check.n_over_tolerance.sum()) if len(m.qp_check) else 0, tolerance=tol)
-    config = dict(
-        options=options, **cli.provenance(commit), vehicle=vehicle._asdict(), wall_s=time.time() - t0,
-        timing=m.timing, n_runs=m.n_runs,
-        interval="Wilson score interval, 95 % (z = 1.959964), of the lost fraction k / n",
-        loss=f"cross-track error > {args.loss_threshold} m at any step with t >= 5 s, or state outside the envelope "
-             f"(non-finite, |pitch| >= pi/2 - 1e-3, error >= 1 km)",
-        error_zero="error 0 (nominal plant) is run once per controller and reported for every group",
-        groups={g: list(params.GROUPS[g]) for g in groups}, qp_check=qp_check)
+    config = run_record(args, options, commit, vehicle, m, time.time() - t0, groups, tol)
     io.write_csv(m.margin, os.path.join(args.out, "margin.csv"))
     io.write_csv(m.per_seed, os.path.join(args.out, "per_seed.csv"))
     io.write_csv(m.qp_check, os.path.join(args.out, "qp_check.csv"))
@@ -282,6 +272,21 @@ def main(argv=None):
     store.finish()
     report(args, m, config)
     return 0
+
+
+def run_record(a, options, commit, vehicle, m, wall, groups, tol):
+    """config.json: the options, provenance, pace, definitions and the ProxSuite check's totals."""
+    n_qps = int(m.qp_check.n_qps.sum()) if len(m.qp_check) else 0
+    qp_check = dict(n_qps=n_qps, max_err=float(m.qp_check.max_err.max()) if n_qps else None,
+                    n_over_tolerance=int(m.qp_check.n_over_tolerance.sum()) if len(m.qp_check) else 0, tolerance=tol)
+    return dict(
+        options=options, **cli.provenance(commit), vehicle=vehicle._asdict(), wall_s=wall,
+        timing=m.timing, n_runs=m.n_runs,
+        interval="Wilson score interval, 95 % (z = 1.959964), of the lost fraction k / n",
+        loss=f"cross-track error > {a.loss_threshold} m at any step with t >= 5 s, or state outside the envelope "
+             f"(non-finite, |pitch| >= pi/2 - 1e-3, error >= 1 km)",
+        error_zero="error 0 (nominal plant) is run once per controller and reported for every group",
+        groups={g: list(params.GROUPS[g]) for g in groups}, qp_check=qp_check)
 
 
 def report(a, m, config):
