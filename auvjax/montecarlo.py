@@ -308,7 +308,6 @@ class Study(NamedTuple):
     """A Monte Carlo study's batches and how they were obtained (``run_study``)."""
 
     batches: list  # ``batch_arrays`` of every batch, in seed order (with the ProxSuite check)
-    batch_size: int  # seeds per compiled call (padded)
     first_batch_s: float | None  # wall time of the first batch computed here, compile included
     n_loaded: int  # batches loaded from an earlier run instead of computed
     paths_s: np.ndarray | None  # (k_paths, steps + 1, 6) poses of the first seeds, when computed here
@@ -378,8 +377,7 @@ def run_study(cfg: MCConfig, dist: DisturbanceParams, base_key, seed_start: int,
         from auvjax import runstore
 
         done = runstore.gather(done)  # every process's batches, on every process
-    return Study([done[lo] for lo in sorted(done)], size, first[0] if first else None, n_loaded,
-                 paths[0] if paths else None)
+    return Study([done[lo] for lo in sorted(done)], first[0] if first else None, n_loaded, paths[0] if paths else None)
 
 
 def batch_arrays(res: SeedResult, seeds, n: int, steps: int, n_bins: int) -> dict:
