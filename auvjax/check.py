@@ -11,6 +11,9 @@ least squares on stationarity, clipped to the sign each side allows, and ProxSui
 (x, z) without Ruiz scaling. Its stopping test is then a KKT certificate: stationarity and
 primal feasibility within eps, z sign-feasible and zero off the active rows by construction. A
 polished JAX solution passes it in 0 iterations; any other x gets ordinary ProxSuite iterations.
+A relaxed QP's slack problem is warm-started from x alone at eps_abs 1e-9 (tighter targets make
+ProxSuite slow on it); where that solve ends away from x, it is solved again cold at eps_abs 1e-11
+(``penalty_reference``).
 This start is cheaper than one from x alone with scaling, and more accurate: the scaled stopping
 test loosens the accuracy in the original units (docs/performance.md, docs/reproduction.md). A
 failed warm solve falls back to a cold, scaled one. ProxSuite's quirks relied on here: docs/solver.md.
@@ -26,6 +29,8 @@ import proxsuite
 # the studies' tolerance on |x_jax - x_proxsuite|_inf per dtype (docs/solver.md)
 TOLERANCE = {"float64": 1e-6, "float32": 1e-4}
 BIG = 1e20  # ProxSuite's stand-in for an infinite bound
+RELAXED_AGREE = 1e-9  # ``penalty_reference``: a solution this far from x0 is solved again, cold, at
+RELAXED_EPS, RELAXED_MAX_ITER = 1e-11, 1000  # this eps_abs and iteration cap (it takes 50-110 where it ends)
 
 
 class CheckResult(NamedTuple):
@@ -62,8 +67,9 @@ def violations(C, l, u, lb, ub, x):
     return np.maximum(np.max(np.concatenate(parts, axis=1), axis=1, initial=0.0), 0.0)
 
 
-def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_iter=1000):
-    """Solve with ProxSuite dense; returns (x, status name, iterations)."""
+def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_iter=1000, slack_eps=1e-9):
+    """Solve with ProxSuite dense; returns (x, status name, iterations). ``slack_eps``: the tightest
+    eps_abs used on the exact-penalty problem (finite ``penalty``)."""
     H, f, C = (np.asarray(a, dtype=np.float64) for a in (H, f, C))
     n, m = f.shape[0], C.shape[0]
     if np.isfinite(penalty):
@@ -78,7 +84,7 @@ def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_ite
         x_init = None if x0 is None else np.concatenate([x0, np.maximum(
             np.maximum(_fin(l) - C @ x0, C @ x0 - _fin(u)), 0.0)])
         # the slack problem is badly scaled (penalty 1e5 against H ~ 1): a looser target
-        x, status, iters = _solve(Hx, fx, Cx, lo, hi, x_init, max(eps, 1e-9), max_iter)
+        x, status, iters = _solve(Hx, fx, Cx, lo, hi, x_init, max(eps, slack_eps), max_iter)
         return x[:n], status, iters
     Cfull, lo, hi = (a[0] for a in _with_box(C[None], *(np.asarray(a, dtype=np.float64)[None] for a in (l, u, lb, ub))))
     if x0 is None:
@@ -86,6 +92,23 @@ def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_ite
     x0 = np.asarray(x0, dtype=np.float64)
     z0 = active_duals(*(np.asarray(a, dtype=np.float64)[None] for a in (H, f, C, l, u, lb, ub, x0)))[0]
     return _solve(H, f, Cfull, lo, hi, x0, eps, max_iter, z0=z0, scale=False)
+
+
+def penalty_reference(H, f, C, l, u, lb, ub, penalty, x0=None, eps=1e-12, max_iter=1000):
+    """The exact-penalty problem's ProxSuite solution, as ``reference``, made sure of: its slack
+    problem is flat and badly scaled, and at eps_abs 1e-9, warm-started at a point x0 or cold,
+    ProxSuite can stop at a worse point (up to 7.8e-3 away, objective 2e-5 higher, docs/solver.md).
+    Where that solve stops unsolved (1,000 iterations can leave a point 1e-5 off and outside the box)
+    or more than ``RELAXED_AGREE`` from x0 (always, without x0), the problem is solved again cold at
+    eps_abs 1e-11, and that solution is the reference where ProxSuite reports it solved. Returns
+    (x, status name, iterations of both solves)."""
+    x, status, iters = reference(H, f, C, l, u, lb, ub, penalty, x0, eps, max_iter)
+    if status != "PROXQP_SOLVED" or x0 is None or np.max(np.abs(x - x0)) > RELAXED_AGREE:
+        x_t, st_t, it_t = reference(H, f, C, l, u, lb, ub, penalty, None, RELAXED_EPS, RELAXED_MAX_ITER, RELAXED_EPS)
+        iters += it_t
+        if st_t == "PROXQP_SOLVED":
+            x, status = x_t, st_t
+    return x, status, iters
 
 
 def active_duals(H, f, C, l, u, lb, ub, x, tol=1e-9):
@@ -204,7 +227,7 @@ def _check_batch(qps, x, relaxed, penalty, eps) -> dict:
 
     def one(i):
         if relaxed[i]:  # the exact-penalty problem with explicit slacks (rare)
-            x_ref, status, iters = reference(H[i], f[i], C[i], l[i], u[i], lb[i], ub[i], penalty, x[i], eps)
+            x_ref, status, iters = penalty_reference(H[i], f[i], C[i], l[i], u[i], lb[i], ub[i], penalty, x[i], eps)
         else:
             x_ref, status, iters = _solve(H[i], f[i], C_full[i], lo[i], hi[i], x[i], eps, 1000, z0=z0[i],
                                           scale=False, qp=shared, fresh=i == first)

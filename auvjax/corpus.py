@@ -139,7 +139,7 @@ def references(q: qp.QP, penalty: float) -> tuple[np.ndarray, np.ndarray]:
     """ProxSuite references (``check.reference``, float64) of the corpus's QPs: the exact-penalty
     problem first (always feasible); where its solution meets every row within 1e-7, the hard QP
     warm-started from it (the same optimum, to eps_abs 1e-10), otherwise the penalty problem's
-    solution, flagged relaxed. Returns x_ref (B, n) and relaxed (B,)."""
+    solution (``check.penalty_reference``), flagged relaxed. Returns x_ref (B, n) and relaxed (B,)."""
     A = [np.asarray(a, dtype=np.float64) for a in q]
     b, n = A[1].shape
     x_ref, relaxed = np.zeros((b, n)), np.zeros(b, bool)
@@ -153,7 +153,8 @@ def references(q: qp.QP, penalty: float) -> tuple[np.ndarray, np.ndarray]:
             if status != "PROXQP_SOLVED":
                 raise RuntimeError(f"ProxSuite did not solve corpus QP {i}: {status}")
             x = x_hard
-        else:
+        else:  # solved again at a tighter eps: the penalty problem is flat (check.penalty_reference)
+            x, _, _ = check.penalty_reference(*d, penalty=penalty, eps=REF_EPS, max_iter=20000)
             relaxed[i] = True
         x_ref[i] = x
     return x_ref, relaxed

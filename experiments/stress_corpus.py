@@ -4,7 +4,8 @@ The states and their classes are described in ``auvjax.corpus``; the QPs are reb
 where they are used (tests/test_corpus.py, experiments/qp_anchors.py); the file also holds their
 ProxSuite references (``corpus.references``).
 
-    python experiments/stress_corpus.py            # writes tests/data/stress_corpus.npz
+    python experiments/stress_corpus.py                    # writes tests/data/stress_corpus.npz
+    python experiments/stress_corpus.py --references-only  # new references for the stored states
 """
 
 from __future__ import annotations
@@ -24,7 +25,12 @@ def main(argv=None):
     ap = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=OUT, help="the .npz to write (default: tests/data/stress_corpus.npz)")
+    ap.add_argument("--references-only", action="store_true",
+                    help="keep the states of the existing --out file (recorded ones depend on the solver) and "
+                         "make only their ProxSuite references again")
     args = ap.parse_args(argv)
+    if args.references_only and not os.path.isfile(args.out):
+        ap.error(f"--references-only: no corpus {args.out!r} to read")
     cli.fuse_small_loops()
     import jax
 
@@ -32,7 +38,7 @@ def main(argv=None):
     from auvjax import corpus, io
     from auvjax.closedloop import MPC_QP
 
-    data = corpus.generate()
+    data = corpus.load(args.out) if args.references_only else corpus.generate()
     data["x_ref"], data["relaxed"] = corpus.references(corpus.qps(data), MPC_QP.penalty)
     io.write_npz(args.out, **data)
     counts = ", ".join(f"{c} {int((data['cls'] == i).sum())}" for i, c in enumerate(corpus.CLASSES))

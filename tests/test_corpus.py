@@ -20,12 +20,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from auvjax import check, closedloop, corpus, mpc, qp, structure
+from auvjax import check, closedloop, corpus, mpc, qp, structure, trajectories
 from auvjax.params import PAPER_MPC
 
 PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "stress_corpus.npz")
 S = closedloop.MPC_QP  # the closed loop's settings (rho 0.05); the generic default differs only in rho
 TOL64 = 1e-6
+GAP = 1e-9  # relaxed QPs: penalty objective above the reference's, relative (``_assert_all_right``)
 
 
 def _solve(data, warm, states, settings, structured):
@@ -75,16 +76,16 @@ def _penalty_gap_all(stress, x):
 def _assert_all_right(stress, r):
     """Every QP converged with the reference's status. A QP that meets its rows: within 1e-6 of the
     reference. A relaxed one is judged on the penalty problem it is: an exact active-set point (the
-    polish's KKT test passed), its objective at most the reference's (relative 1e-10: the objectives, up
-    to 1e6 and mostly penalty, carry rounding of about 1e-11), and within 1e-4 of it. The penalty
-    problems are flat (H >= 0.2 I against penalty terms up to 1e6): on one edge-of-loss QP ProxSuite's
-    solution is 3e-5 from ours with an objective 3e-9 above ours, and it returns to that point when
-    warm-started at ours (docs/solver.md)."""
+    polish's KKT test passed), within 1e-6 of it too, and its objective at most the reference's (relative
+    1e-9: at 1e-11 apart the penalty terms, up to 1e6, move the objective by about that). The penalty
+    problems are flat (H >= 0.2 I against penalty terms up to 1e6), so their references are ProxSuite's
+    at eps_abs 1e-11 (``check.penalty_reference``): at 1e-9 one edge-of-loss reference was 3e-5 from
+    ours with an objective 3e-9 above ours (docs/solver.md)."""
     c, _ = stress
     err = np.max(np.abs(r.x - c["x_ref"]), axis=1)
     bad = np.flatnonzero((err > TOL64) & ~c["relaxed"])
     assert bad.size == 0, [(int(i), corpus.CLASSES[c["cls"][i]], float(err[i])) for i in bad[:10]]
-    assert np.all(_penalty_gap(stress, r.x) <= 1e-10) and np.all(err[c["relaxed"]] <= 1e-4)
+    assert np.all(_penalty_gap(stress, r.x) <= GAP) and np.all(err[c["relaxed"]] <= TOL64)
     assert np.all(r.converged & r.polished)
     assert np.all(r.status == np.where(c["relaxed"], qp.RELAXED, qp.SOLVED))
     assert np.array_equal(r.relaxed, c["relaxed"])
@@ -104,9 +105,9 @@ def test_corpus_covers_the_classes(stress):
 
 
 def test_stored_references_are_proxsuites(stress):
-    """Every 12th QP re-solved by ProxSuite here (cold, eps_abs 1e-10): the stored reference is its
-    solution. 1e-7: the penalty problems are badly scaled (penalty 1e5 against H ~ 1) and ProxSuite's
-    own accuracy on them is about 1e-8."""
+    """Every 12th QP re-solved by ProxSuite here (cold, eps_abs 1e-10; 1e-11 for the penalty problems
+    of the relaxed ones): the stored reference is its solution. 1e-7: the penalty problems are badly
+    scaled (penalty 1e5 against H ~ 1) and ProxSuite's own accuracy on them is about 1e-8."""
     c, q = stress
     idx = np.arange(0, c["cls"].size, 12)
     sub = jax.tree.map(lambda a: a[idx], q)
@@ -142,7 +143,7 @@ def test_no_qp_is_reported_converged_while_off(stress):
     r = _run(stress, None, False, short)
     err = np.max(np.abs(r.x - c["x_ref"]), axis=1)
     assert np.sum(err > TOL64) >= 50  # the test has teeth
-    off = np.where(c["relaxed"], _penalty_gap_all(stress, r.x) > 1e-10, err > TOL64)
+    off = (err > TOL64) | (_penalty_gap_all(stress, r.x) > GAP)
     assert not np.any(r.converged & off)
     assert np.all(r.status[~r.converged] != qp.SOLVED)
 
@@ -159,3 +160,38 @@ def test_float32_every_10th_qp(stress):
     assert np.all(np.isfinite(x)) and np.all(x >= np.asarray(q32.lb)) and np.all(x <= np.asarray(q32.ub))
     err = np.max(np.abs(x - c["x_ref"][idx]), axis=1)
     assert np.sum(r.converged) >= 0.9 * idx.size and np.all(err[r.converged] <= 1e-3)
+
+
+# Three relaxed QPs of a margin-study run (paper controller, dynamic plant, +-1 % error on every
+# coefficient, seeds that kept the path): pose s, MPC state v(k-1) and step k on the raster.
+MARGIN_RELAXED = (
+    ([59.257498591674775, 8.311956208672553, -40.63997588441353, 3.152156898779798, -1.251159980848184,
+      0.03549994780140335], [0.7280144912100645, -0.7433436657747782, 0.5048951477822705, -0.19737073879582956,
+                             -0.01375668059058988, 0.12667843397044337], 137),
+    ([40.76690716759007, 40.0612625605962, -22.46945693523858, 3.1290568030410686, 1.2579646131535478,
+      -1.7053336751061454], [-0.21039525654833874, -1.3261274786736708, 0.6504923959215676, -0.24439008959351258,
+                             -0.003977683681382626, -0.06312327305940252], 401),
+    ([9.890114664591927, 19.587340626203712, -31.998520440822904, 3.110869805164943, 0.43703461568176033,
+      1.3834903770395421], [-0.32808124974533215, -1.2913547393352676, 0.1385486205015073, -0.06420654921845832,
+                            -0.05298555540120877, -0.22791176246776335], 261),
+)
+
+
+def test_check_keeps_a_relaxed_qps_optimum():
+    """The study's check must not call the penalty problem's optimum off. Warm-started at it, ProxSuite
+    (eps_abs 1e-9) stops up to 7.8e-3 away on these QPs (the failure the check guards against, asserted
+    so the test has teeth); ``check_many`` then solves again cold at eps_abs 1e-11 and agrees with the
+    optimum to 1e-9. The optimum here is ProxSuite's own at 1e-11,
+    which the JAX solver reached within 3e-12 in the run."""
+    tr = trajectories.get("raster")
+    s, v, k = (jnp.asarray(np.array(a)) for a in zip(*MARGIN_RELAXED))
+    q = jax.jit(jax.vmap(lambda s, v, k: mpc.build_qp(PAPER_MPC, tr, s, v, k)))(s, v, k)
+    A = [np.asarray(a) for a in q]
+    one = [[a[i] for a in A] for i in range(len(MARGIN_RELAXED))]
+    opt = [check.reference(*d, S.penalty, None, 1e-11, 1000, 1e-11) for d in one]
+    assert all(o[1] == "PROXQP_SOLVED" for o in opt)
+    x_opt = np.stack([o[0] for o in opt])
+    warm = np.stack([check.reference(*d, S.penalty, x, 1e-12)[0] for d, x in zip(one, x_opt)])
+    assert np.max(np.abs(warm - x_opt)) > 1e-3
+    out = check.check_many(q, x_opt, np.ones(len(MARGIN_RELAXED), bool), penalty=S.penalty)
+    assert np.all(out["err_inf"] <= 1e-9)
