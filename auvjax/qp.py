@@ -348,12 +348,19 @@ def _polish_admm(sp: Scaled, settings: Settings, state: ADMMState):
         return r + 1, (xs_r, ops.cs(xs_r), yb_r * d, yc_r / e), x_p, yb_p, yc_p, ok_p | ok_r
 
     c = (jnp.array(0, jnp.int32), (state.zb, state.zc, state.yb, state.yc), x_a, yb_a, yc_a, jnp.array(False))
-    if settings.early_exit:
-        c = jax.lax.while_loop(lambda c: ~c[5] & (c[0] < settings.polish_rounds), one_round, c)
-    else:
-        for _ in range(settings.polish_rounds):
-            c = one_round(c)
+    c = _rounds(one_round, c, settings)
     return c[2:5], c[5]
+
+
+def _rounds(one_round, c, settings: Settings):
+    """Up to ``polish_rounds`` rounds of ``one_round`` on the carry c = (round, ..., accepted): under
+    early_exit a while loop to the first accepted round (under vmap, until every lane has one),
+    otherwise all of them unrolled (reverse-mode AD)."""
+    if settings.early_exit:
+        return jax.lax.while_loop(lambda c: ~c[-1] & (c[0] < settings.polish_rounds), one_round, c)
+    for _ in range(settings.polish_rounds):
+        c = one_round(c)
+    return c
 
 
 def _residuals(sp: Scaled, x, y_b, y_c, sat):
@@ -415,12 +422,7 @@ def _fallback(sp: Scaled, settings: Settings, inp) -> Outcome:
     sat0, _ = saturated(Cs @ xs, yc)
     c = (jnp.array(0, jnp.int32), (xs, Cs @ xs, yb, yc), jnp.clip(d * xs, lb_, ub_), yb / d, yc * e, sat0,
          jnp.array(False))
-    if settings.early_exit:
-        c = jax.lax.while_loop(lambda c: ~c[-1] & (c[0] < settings.polish_rounds), one_round, c)
-    else:
-        for _ in range(settings.polish_rounds):
-            c = one_round(c)
-    _, _, x_f, yb_f, yc_f, sat_i, ok_r = c
+    _, _, x_f, yb_f, yc_f, sat_i, ok_r = _rounds(one_round, c, settings)
     ok_f = ok_r  # the interior point's residual test alone can pass points 1e-3 off (docs/solver.md)
     if soft:
         cert_f = jnp.array(False)

@@ -119,11 +119,12 @@ class Bench:
         import numpy as np
 
         idx = (self.feas if subset == "feasible" else np.arange(self.B))[::stride]
+        flagged = None if flagged is None else np.asarray(flagged).astype(bool)  # qpax reports 0/1 integers
         err = np.max(np.abs(np.asarray(x)[:, :self.n] - self.x_ref[idx]), axis=1)
         row = dict(solver=solver, set=subset, n_qps=idx.size, qps_per_s=idx.size / seconds, first_call_s=first,
                    max_err=float(err.max()), n_over_tol=int((err > TOL).sum()),
-                   n_reported_unconverged=None if flagged is None else int(np.sum(~np.asarray(flagged))),
-                   n_converged_but_off=None if flagged is None else int(np.sum(np.asarray(flagged) & (err > TOL))),
+                   n_reported_unconverged=None if flagged is None else int(np.sum(~flagged)),
+                   n_converged_but_off=None if flagged is None else int(np.sum(flagged & (err > TOL))),
                    note=note)
         self.rows.append(row)
         print(f"{solver:18s} {subset:8s} {row['qps_per_s']:8.0f} QPs/s  max err {row['max_err']:.1e}  "

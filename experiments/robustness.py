@@ -276,9 +276,12 @@ def main(argv=None):
 
 def run_record(a, options, commit, vehicle, m, wall, groups, tol):
     """config.json: the options, provenance, pace, definitions and the ProxSuite check's totals."""
-    n_qps = int(m.qp_check.n_qps.sum()) if len(m.qp_check) else 0
-    qp_check = dict(n_qps=n_qps, max_err=float(m.qp_check.max_err.max()) if n_qps else None,
-                    n_over_tolerance=int(m.qp_check.n_over_tolerance.sum()) if len(m.qp_check) else 0, tolerance=tol)
+    q = m.qp_check
+    if len(q):  # error 0 is one run per controller, reported for every group: its QPs counted once
+        q = q[(q.error != 0) | (q.group == groups[0])]
+    n_qps = int(q.n_qps.sum()) if len(q) else 0
+    qp_check = dict(n_qps=n_qps, max_err=float(q.max_err.max()) if n_qps else None,
+                    n_over_tolerance=int(q.n_over_tolerance.sum()) if len(q) else 0, tolerance=tol)
     return dict(
         options=options, **cli.provenance(commit), vehicle=vehicle._asdict(), wall_s=wall,
         timing=m.timing, n_runs=m.n_runs,

@@ -4,8 +4,9 @@ state rows no input meets, recorded sinusoid and edge-of-loss runs), each agains
 
 Tolerance 1e-6 (the product's float64 bound). The references are ProxSuite's at eps_abs 1e-10
 (``corpus.references``), stored with the corpus; ``test_stored_references_are_proxsuites`` re-solves a
-sample here. A relaxed reference (state rows no input meets) is the exact-penalty problem's solution: the
-JAX solver solves the same penalty problem (``qp.Settings.penalty``).
+sample here. A relaxed reference (state rows no input meets) is the exact-penalty problem's solution (eps_abs
+1e-11 where ProxSuite ends solved, ``check.penalty_reference``): the JAX solver solves the same penalty problem
+(``qp.Settings.penalty``).
 
 Every path the product uses is checked on all 480: the generic solver cold (the interior point) and
 warm-started (ADMM, polish, interior-point fallback), and the structured operators of the closed loop

@@ -91,6 +91,15 @@ def test_every_cli_rejects_an_unknown_option_in_one_line(tmp_path, script):
     assert os.listdir(tmp_path) == []
 
 
+def test_stress_corpus_references_only_needs_a_corpus(tmp_path):
+    """``stress_corpus.py --references-only`` keeps the states of an existing corpus: without one, one line,
+    exit 2, nothing written."""
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "stress_corpus.py"), "--references-only",
+                        "--out", str(tmp_path / "none.npz")], capture_output=True, text=True, timeout=120)
+    assert_usage_error(r, "--references-only")
+    assert os.listdir(tmp_path) == []
+
+
 def test_bad_input_fails_before_jax_is_imported():
     """Validation imports no JAX: the CLI module and auvjax.cli load without it."""
     code = (f"import sys; sys.argv = ['monte_carlo.py', '--seeds', '0']; sys.path.insert(0, {ROOT!r});"

@@ -135,7 +135,7 @@ def test_cli_tiny_margin_run_end_to_end(tmp_path):
     assert cfg["n_runs"] == 3 * 3  # error 0 once, 20 % for each group
     qpc = pd.read_csv(out / "qp_check.csv")
     assert (qpc.n_qps == 24).all() and qpc.max_err.max() <= 1e-6  # seed 0 kept the path at every point
-    assert "Wilson" in cfg["interval"]
+    assert cfg["qp_check"]["n_qps"] == 3 * 24  # the error-0 run's QPs once, not once per group
     assert "Wilson" in cfg["interval"]
     assert (out / "margin.png").exists() and not (out / "batches").exists()
 
