@@ -12,8 +12,8 @@ least squares on stationarity, clipped to the sign each side allows, and ProxSui
 primal feasibility within eps, z sign-feasible and zero off the active rows by construction. A
 polished JAX solution passes it in 0 iterations; any other x gets ordinary ProxSuite iterations.
 A relaxed QP's slack problem is warm-started from x alone at eps_abs 1e-9 (tighter targets make
-ProxSuite slow on it); where that solve ends away from x, it is solved again cold at eps_abs 1e-11
-(``penalty_reference``).
+ProxSuite slow on it); where that solve stops unsolved or away from x, it is solved again cold at
+eps_abs 1e-11 (``penalty_reference``).
 This start is cheaper than one from x alone with scaling, and more accurate: the scaled stopping
 test loosens the accuracy in the original units (docs/performance.md, docs/reproduction.md). A
 failed warm solve falls back to a cold, scaled one. ProxSuite's quirks relied on here: docs/solver.md.
