@@ -246,7 +246,7 @@ def check_study_options(a) -> None:
         seed_range(getattr(a, "seed_start", 0), a.seeds)
     if "base_seed" in have:
         int_range("--base-seed", a.base_seed, 0, 2**63 - 1)
-    if "trajectory" in have:
+    if "trajectory" in have and not waypoints.is_file(a.trajectory):  # a file: read once, below
         trajectory(a.trajectory)
     if "disturbance" in have:
         disturbance(a.disturbance)
@@ -254,11 +254,10 @@ def check_study_options(a) -> None:
         plant(a.plant)
     if "controller" in have:
         choice("--controller", a.controller, CONTROLLERS)
-    if "vehicle" in have:
-        vehicle(a.vehicle)
+    mpc = _vehicle_file(a.vehicle)[1] if "vehicle" in have else None
     if "trajectory" in have and waypoints.is_file(a.trajectory):
-        mpc = params.read_vehicle(getattr(a, "vehicle", "falcon"))[1]
-        fast, limit = waypoints.max_speed(waypoints.read(a.trajectory)), min(mpc.X_max[6:9])
+        mpc = params.read_vehicle("falcon")[1] if mpc is None else mpc
+        fast, limit = waypoints.max_speed(_waypoint_file(a.trajectory)), min(mpc.X_max[6:9])
         if fast > limit:
             warn(f"{os.path.basename(a.trajectory)} asks for up to {fast:.3g} m/s, above the vehicle's "
                  f"smallest velocity limit ({limit:g} m/s per body axis): the vehicle may fall behind the reference")
@@ -291,11 +290,16 @@ def study_config(a, **overrides):
 
 def vehicle(path: str, option: str = "--vehicle") -> str:
     """A vehicle file (or shipped name) that ``params.read_vehicle`` accepts."""
+    _vehicle_file(path, option)
+    return path
+
+
+def _vehicle_file(path: str, option: str = "--vehicle"):
+    """``params.read_vehicle(path)``, its errors as ``UsageError``."""
     try:
-        params.read_vehicle(path)
+        return params.read_vehicle(path)
     except params.VehicleFileError as e:
         raise UsageError(f"{option}: {e}") from None
-    return path
 
 
 def tag(value: str) -> str:
@@ -393,6 +397,12 @@ def trajectory(name: str, option: str = "--trajectory") -> str:
     """A built-in trajectory name or a waypoint file (``waypoints.read``) lasting at least 12 periods."""
     if not waypoints.is_file(name):
         return choice(option, name, TRAJECTORIES + ("PATH.csv",))
+    _waypoint_file(name, option)
+    return name
+
+
+def _waypoint_file(name: str, option: str = "--trajectory") -> waypoints.Waypoints:
+    """``waypoints.read(name)`` lasting at least 12 periods, its errors as ``UsageError``."""
     try:
         w = waypoints.read(name)
     except waypoints.WaypointFileError as e:
@@ -400,7 +410,7 @@ def trajectory(name: str, option: str = "--trajectory") -> str:
     if round(w.duration / params.PAPER_MPC.T) < 12:
         raise UsageError(f"{option}: {os.path.basename(name)} lasts {w.duration:g} s; at least "
                          f"{12 * params.PAPER_MPC.T:g} s (12 periods: the statistics start after 5 s)")
-    return name
+    return w
 
 
 def plant(name: str, option: str = "--plant") -> str:
