@@ -246,8 +246,12 @@ def check_study_options(a) -> None:
         seed_range(getattr(a, "seed_start", 0), a.seeds)
     if "base_seed" in have:
         int_range("--base-seed", a.base_seed, 0, 2**63 - 1)
-    if "trajectory" in have and not waypoints.is_file(a.trajectory):  # a file: read once, below
-        trajectory(a.trajectory)
+    w = None  # a waypoint file's waypoints, read once (the speed warning below needs them)
+    if "trajectory" in have:
+        if waypoints.is_file(a.trajectory):
+            w = _waypoint_file(a.trajectory)
+        else:
+            trajectory(a.trajectory)
     if "disturbance" in have:
         disturbance(a.disturbance)
     if "plant" in have:
@@ -255,9 +259,9 @@ def check_study_options(a) -> None:
     if "controller" in have:
         choice("--controller", a.controller, CONTROLLERS)
     mpc = _vehicle_file(a.vehicle)[1] if "vehicle" in have else None
-    if "trajectory" in have and waypoints.is_file(a.trajectory):
+    if w is not None:
         mpc = params.read_vehicle("falcon")[1] if mpc is None else mpc
-        fast, limit = waypoints.max_speed(_waypoint_file(a.trajectory)), min(mpc.X_max[6:9])
+        fast, limit = waypoints.max_speed(w), min(mpc.X_max[6:9])
         if fast > limit:
             warn(f"{os.path.basename(a.trajectory)} asks for up to {fast:.3g} m/s, above the vehicle's "
                  f"smallest velocity limit ({limit:g} m/s per body axis): the vehicle may fall behind the reference")

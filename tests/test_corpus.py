@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from auvjax import check, closedloop, corpus, mpc, qp, structure, trajectories
+from auvjax import check, closedloop, corpus, mpc, qp, structure
 from auvjax.params import PAPER_MPC
 
 PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "stress_corpus.npz")
@@ -182,11 +182,10 @@ def test_check_keeps_a_relaxed_qps_optimum():
     """The study's check must not call the penalty problem's optimum off. Warm-started at it, ProxSuite
     (eps_abs 1e-9) stops up to 7.8e-3 away on these QPs (the failure the check guards against, asserted
     so the test has teeth); ``check_many`` then solves again cold at eps_abs 1e-11 and agrees with the
-    optimum to 1e-9. The optimum here is ProxSuite's own at 1e-11,
-    which the JAX solver reached within 3e-12 in the run."""
-    tr = trajectories.get("raster")
-    s, v, k = (jnp.asarray(np.array(a)) for a in zip(*MARGIN_RELAXED))
-    q = jax.jit(jax.vmap(lambda s, v, k: mpc.build_qp(PAPER_MPC, tr, s, v, k)))(s, v, k)
+    optimum to 1e-9. The optimum here is ProxSuite's own at 1e-11, which the JAX solver reached within
+    3e-12 in the run."""
+    s, v, k = (np.array(a) for a in zip(*MARGIN_RELAXED))
+    q = corpus.qps(dict(traj=np.full(k.size, corpus.TRAJECTORIES.index("raster")), k=k, s=s, v_prev=v))
     A = [np.asarray(a) for a in q]
     one = [[a[i] for a in A] for i in range(len(MARGIN_RELAXED))]
     opt = [check.reference(*d, S.penalty, None, 1e-11, 1000, 1e-11) for d in one]
