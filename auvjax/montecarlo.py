@@ -24,7 +24,7 @@ from auvjax import check, closedloop, metrics
 from auvjax.disturbances import DisturbanceParams
 
 # the --param-error groups and spec parser live in params (no JAX import); re-exported here
-from auvjax.params import FALCON, GROUPS, PERTURBABLE, VehicleParams, parse_param_error  # noqa: F401
+from auvjax.params import FALCON, GROUPS, OFFSET_OF, PERTURBABLE, VehicleParams, parse_param_error  # noqa: F401
 
 # Per-step histogram of the cross-track error: log-spaced bin edges (m).
 HIST_EDGES = np.concatenate([[0.0], np.logspace(-6, 3, 181)])
@@ -77,23 +77,38 @@ def seed_keys(base_key, seed) -> SeedKeys:
 
 
 def draw_scales(key, param_error, fractions=None) -> jax.Array:
-    """Independent uniform scale factors 1 + U(-e, e), one per perturbed coefficient.
+    """Independent uniform draws, one per name of ``param_error``: the scale factor 1 + U(-e, e) of a
+    coefficient, the offset U(-e, e) (m) of a ``params.OFFSETS`` name.
 
     ``fractions``: a traced (P,) array of the e's replacing ``param_error``'s (whose names stay),
     so a sweep over error sizes compiles once; seed i then draws the same U(-1, 1) at every size.
+    The offsets (last in ``param_error``) draw from their own key, so a spec without them draws
+    exactly what it drew before they existed.
     """
     if not param_error:
         return jnp.zeros((0,))
     e = jnp.asarray([frac for _, frac in param_error]) if fractions is None else fractions
-    return 1.0 + e * jax.random.uniform(key, (len(param_error),), minval=-1.0, maxval=1.0)
+    n_off = sum(name in OFFSET_OF for name, _ in param_error)
+    n_rel = len(param_error) - n_off
+    if any(name in OFFSET_OF for name, _ in param_error[:n_rel]):
+        raise ValueError("param_error: the offsets must come last (params.parse_param_error's order)")
+    u = jax.random.uniform(key, (n_rel,), minval=-1.0, maxval=1.0)
+    if not n_off:
+        return 1.0 + e * u
+    u_off = jax.random.uniform(jax.random.fold_in(key, 1), (n_off,), minval=-1.0, maxval=1.0)
+    return jnp.concatenate([1.0 + e[:n_rel] * u, e[n_rel:] * u_off])
 
 
 def perturb(p: VehicleParams, param_error, scales) -> VehicleParams:
-    return p._replace(**{name: getattr(p, name) * scales[i] for i, (name, _) in enumerate(param_error)})
+    """The plant of one draw: each coefficient times its scale, then each offset added to its centre."""
+    names = [name for name, _ in param_error]
+    p = p._replace(**{n: getattr(p, n) * scales[i] for i, n in enumerate(names) if n not in OFFSET_OF})
+    return p._replace(**{OFFSET_OF[n]: getattr(p, OFFSET_OF[n]) + scales[i] for i, n in enumerate(names)
+                         if n in OFFSET_OF})
 
 
 class SeedResult(NamedTuple):
-    scales: jax.Array  # (P,) drawn scale factors
+    scales: jax.Array  # (P,) drawn scale factors (offsets in m for params.OFFSETS names)
     cte_mean: jax.Array
     cte_max: jax.Array
     cte_min: jax.Array
@@ -506,7 +521,8 @@ def seed_table(batches, names):
         for i, seed in enumerate(b["seed"].tolist()):
             div = bool(b["diverged"][i])
             row = {"seed": seed}
-            row.update({f"scale_{nm}": float(b["scales"][i, j]) for j, nm in enumerate(names)})
+            row.update({(f"{nm}_m" if nm in OFFSET_OF else f"scale_{nm}"): float(b["scales"][i, j])
+                        for j, nm in enumerate(names)})
             for col, key in (("cte_mean_m", "cte_mean"), ("cte_max_m", "cte_max"), ("cte_min_m", "cte_min"),
                              ("cte_rms_m", "cte_rms"), ("cte_final_m", "cte_final"),
                              ("qp_residual_max", "qp_residual_max")):

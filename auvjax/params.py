@@ -173,6 +173,11 @@ ADDED_MASS = ("X_dvx", "Y_dvy", "Z_dvz", "K_dwx", "M_dwy", "N_dwz")
 LINEAR_DAMPING = ("X_vx", "Y_vy", "Z_vz", "K_wx", "M_wy", "N_wz")
 QUADRATIC_DAMPING = ("X_vxvx", "Y_vyvy", "Z_vzvz", "K_wxwx", "M_wywy", "N_wzwz")
 RESTORING = ("m", "b", "xB", "yB", "zB")
+# Absolute errors (m) added to the centre of buoyancy xB, yB, zB. With the centre of gravity at the body
+# origin, eq. (13) depends on the centres only through r_B - r_G, so these stand for the error of both
+# centres together (an r_G error's effect on M_RB and C_RB is left out: the model keeps r_G = 0).
+OFFSETS = ("xB_offset", "yB_offset", "zB_offset")
+OFFSET_OF = dict(zip(OFFSETS, ("xB", "yB", "zB")))
 
 # --param-error groups (plain Python, so CLIs validate a spec before importing JAX);
 # any single coefficient name is accepted as well.
@@ -187,20 +192,27 @@ GROUPS = {
     "cob": ("xB", "yB", "zB"),
     "restoring": RESTORING,
     "all": ADDED_MASS + LINEAR_DAMPING + QUADRATIC_DAMPING + RESTORING,
+    "cob_offset": OFFSETS,  # absolute, in metres: 'cob_offset=0.01' is +-1 cm on each axis
 }
-PERTURBABLE = GROUPS["all"]
+PERTURBABLE = GROUPS["all"]  # the coefficients a relative error scales
+ERROR_NAMES = PERTURBABLE + OFFSETS  # every name a --param-error spec can hold, in the order it returns them
+# The rigid-body quantities at measurement accuracy (held fixed under a hydrodynamic sweep, issue 33):
+# m and b weighed to +-2 % of the weight, the centres located to +-1 cm. Assumed, typical of a
+# laboratory's trim and inclining tests (docs/robustness.md).
+RIGID_BODY = "mass=0.02,buoyancy=0.02,cob_offset=0.01"
 
 
 def parse_param_error(spec: str) -> tuple[tuple[str, float], ...]:
     """'added_mass=0.2,damping=0.3' -> ((coefficient, relative error), ...); 'none' -> ().
 
     Args:
-        spec: comma-separated NAME=FRACTION items, NAME a coefficient of ``PERTURBABLE`` or a group
-            of ``GROUPS``, FRACTION in [0, 1); 'none' or '' for no error. A later item overrides
-            an earlier one for the coefficients they share.
+        spec: comma-separated NAME=FRACTION items, NAME a coefficient of ``PERTURBABLE``, an offset of
+            ``OFFSETS`` (FRACTION is then an absolute error in metres) or a group of ``GROUPS``,
+            FRACTION in [0, 1); 'none' or '' for no error. A later item overrides an earlier one for
+            the coefficients they share.
 
     Returns:
-        ((coefficient, fraction), ...) in ``PERTURBABLE`` order, each coefficient once.
+        ((name, fraction), ...) in ``ERROR_NAMES`` order (offsets last), each name once.
 
     Raises:
         ValueError: a malformed item, an unknown name or a fraction outside [0, 1); the message
@@ -223,15 +235,15 @@ def parse_param_error(spec: str) -> tuple[tuple[str, float], ...]:
             raise ValueError(f"--param-error {name}: fraction must be in [0, 1), got {frac}")
         if name in GROUPS:
             names = GROUPS[name]
-        elif name in PERTURBABLE:
+        elif name in ERROR_NAMES:
             names = (name,)
         else:
             raise ValueError(
                 f"--param-error: unknown coefficient or group {name!r}; groups: {', '.join(sorted(GROUPS))}; "
-                f"coefficients: {', '.join(PERTURBABLE)}")
+                f"coefficients: {', '.join(ERROR_NAMES)}")
         for n in names:
             out[n] = frac
-    return tuple((n, out[n]) for n in PERTURBABLE if n in out)
+    return tuple((n, out[n]) for n in ERROR_NAMES if n in out)
 
 
 INF = math.inf

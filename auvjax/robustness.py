@@ -2,10 +2,12 @@
 
 A margin point is (controller, group, error e): every coefficient of the group gets the plant
 scale factor 1 + e U, U ~ U(-1, 1) drawn per seed and coefficient (``montecarlo.draw_scales``),
-the others stay at Table 1. All points of one controller run through one compiled
-``montecarlo.run_batch``: the perturbed names are always all of ``params.PERTURBABLE`` and the
-group and size enter only as the traced ``fractions`` vector (e on the group, 0 elsewhere, so the
-other coefficients are multiplied by exactly 1). Seed i draws the same U at every point.
+the others stay at Table 1, or at a held error (``held``, e.g. the rigid body at measurement
+accuracy, ``params.RIGID_BODY``). All points of one controller run through one compiled
+``montecarlo.run_batch``: the perturbed names are always all of ``params.PERTURBABLE`` (and the
+centre offsets where the design has them) and the group and size enter only as the traced
+``fractions`` vector (e on the group, the held sizes, 0 elsewhere, so the other coefficients are
+multiplied by exactly 1). Seed i draws the same U at every point.
 """
 
 from __future__ import annotations
@@ -22,16 +24,31 @@ GROUPS = ("all", "added_mass", "linear_damping", "quadratic_damping", "restoring
 ERRORS = (0.0, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 Z95 = 1.959963984540054  # standard normal 97.5 % quantile
 PARAM_ERROR = tuple((name, 0.0) for name in params.PERTURBABLE)  # names only; sizes come as fractions
+# the names of a design that holds or sweeps centre offsets (``param_error``): a design without them
+# keeps PARAM_ERROR, and so every draw it made before offsets existed
+PARAM_ERROR_OFFSETS = tuple((name, 0.0) for name in params.ERROR_NAMES)
 
 
-def fractions(group: str, error: float) -> np.ndarray:
-    """The (len(PERTURBABLE),) error sizes of a margin point: ``error`` on the group's coefficients."""
+def param_error(groups, held=()) -> tuple:
+    """The names every point of a design perturbs: ``PARAM_ERROR``, or ``PARAM_ERROR_OFFSETS`` where a
+    group or a held error (``params.parse_param_error``'s items) has a centre offset."""
+    names = {n for g in groups for n in params.GROUPS[g]} | {n for n, _ in held}
+    return PARAM_ERROR_OFFSETS if names & set(params.OFFSETS) else PARAM_ERROR
+
+
+def fractions(group: str, error: float, held=(), names=PARAM_ERROR) -> np.ndarray:
+    """The error sizes of a margin point, one per name of ``names`` (a ``param_error``): ``error`` on the
+    group's coefficients, each held item's size (``params.parse_param_error``'s items, e.g. of
+    ``params.RIGID_BODY``) on its own, 0 elsewhere; the group wins where both name a coefficient."""
     if group not in params.GROUPS:
         raise ValueError(f"group must be one of {sorted(params.GROUPS)}, got {group!r}")
     if not 0.0 <= error < 1.0:
         raise ValueError(f"error must be in [0, 1), got {error!r}")
-    members = set(params.GROUPS[group])
-    return np.array([error if name in members else 0.0 for name in params.PERTURBABLE])
+    members, sizes = set(params.GROUPS[group]), dict(held)
+    missing = (members | set(sizes)) - {n for n, _ in names}
+    if missing:
+        raise ValueError(f"names {sorted(missing)} are not perturbed by this design (robustness.param_error)")
+    return np.array([error if name in members else sizes.get(name, 0.0) for name, _ in names])
 
 
 def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -84,12 +101,14 @@ class Margin(NamedTuple):
 
 
 def run_margin(configs: dict, groups, errors, dist, base_key, n_seeds: int, batch_size: int, n_check: int,
-               tol: float, store, saved=(), progress=None) -> Margin:
+               tol: float, store, saved=(), progress=None, held=()) -> Margin:
     """Every (controller, group, error) point of the margin study through the Monte Carlo engine.
 
     Args:
-        configs: controller name -> its ``montecarlo.MCConfig`` (param_error ``PARAM_ERROR``).
+        configs: controller name -> its ``montecarlo.MCConfig`` (param_error ``param_error(groups, held)``).
         groups, errors: the coefficient groups and error sizes (error 0 is one run per controller).
+        held: errors held at every point, the nominal one included (``params.parse_param_error``'s
+            items, e.g. of ``params.RIGID_BODY``); none by default.
         dist, base_key: the disturbance model and base key; seed i draws the same U at every point.
         n_seeds, batch_size: seeds per point, seeds per compiled call.
         n_check: the QPs of seeds 0 .. n_check - 1 that kept the path are checked against ProxSuite.
@@ -106,10 +125,13 @@ def run_margin(configs: dict, groups, errors, dist, base_key, n_seeds: int, batc
 
     from auvjax import montecarlo, study
 
+    names = param_error(groups, held)
+    if any(cfg.param_error != names for cfg in configs.values()):
+        raise ValueError("run_margin: each configuration's param_error must be robustness.param_error(groups, held)")
     points = {}  # unique runs per controller: error 0 is the same nominal plant for every group
     for g in groups:
         for e in errors:
-            points.setdefault(tuple(fractions(g, e)), []).append((g, e))
+            points.setdefault(tuple(fractions(g, e, held, names)), []).append((g, e))
     seed_batches = list(montecarlo.batches(0, n_seeds, min(batch_size, n_seeds)))
     margin, per_seed, checks, timing = [], [], [], {}
     key = 0  # global batch index: the RunStore key
@@ -131,21 +153,30 @@ def run_margin(configs: dict, groups, errors, dist, base_key, n_seeds: int, batc
             b = {k: np.asarray(getattr(res, k))[:bt.n] for k in PER_SEED if k != "seed"}
             b["seed"] = np.asarray(bt.seeds[:bt.n], dtype=np.int64)
             todo = [i for i in range(bt.n) if bt.seeds[i] < n_check and not b["lost"][i]]
-            b["check_err"] = np.zeros(0)
+            b["check_err"], b["alloc_check_err"] = np.zeros(0), np.zeros(0)
             if not todo:
                 return b, None
-            return b, lambda: b.update(check_err=montecarlo.check_runs(cfg.sim, res, todo).reshape(-1))
+
+            def checks(b=b, res=res, todo=todo):
+                b["check_err"] = montecarlo.check_runs(cfg.sim, res, todo).reshape(-1)
+                if res.thrusters is not None:  # the allocation QPs as well (none for "pinv")
+                    b["alloc_check_err"] = montecarlo.check_alloc_runs(cfg.sim, res, todo).reshape(-1)
+            return b, checks
 
         done, _ = study.run_batches(plan, compute, store, saved, progress=progress)
         for frac, members in points.items():
             parts = [done[bt.key] for bt in plan if frac_of[bt.key] == frac]
             cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-            errs = cat.pop("check_err")
+            alloc = cat.pop("alloc_check_err")
+            if configs[c].sim.actuators is not None and configs[c].sim.actuators.allocation == "pinv":
+                alloc = np.zeros(0)  # pinv has no QP: check_alloc_runs' zeros are not checks
+            errs = np.concatenate([cat.pop("check_err"), alloc])  # the MPC's QPs, then the allocation's
             for g, e in members:
                 margin.append(margin_row(c, g, e, cat["lost"], cat["time_to_loss"], cat["cte_mean"]))
                 checks.append(dict(controller=c, group=g, error=e, n_qps=errs.size,
                                    max_err=float(errs.max()) if errs.size else float("nan"),
-                                   n_over_tolerance=int((errs > tol).sum()), tolerance=tol))
+                                   n_over_tolerance=int((errs > tol).sum()), tolerance=tol,
+                                   **({"n_alloc_qps": alloc.size} if configs[c].sim.actuators is not None else {})))
                 per_seed.append(pd.DataFrame(dict(controller=c, group=g, error=e, **cat)))
         warm = walls[1:]
         timing[c] = dict(first_batch_s_incl_compile=walls[0][0] if walls else None,

@@ -52,6 +52,10 @@ def build_parser():
     p.add_argument("--groups", default="all",
                    help="comma-separated coefficient groups (any --param-error group of monte_carlo.py); "
                         "'all' = added mass, damping and restoring")
+    p.add_argument("--held", default="none",
+                   help="errors held at every point, the nominal one included: a --param-error spec of "
+                        "monte_carlo.py (offsets such as cob_offset=0.01 in metres), or 'rigid_body' for "
+                        f"the rigid body at measurement accuracy ({params.RIGID_BODY})")
     p.add_argument("--controllers", default=",".join(cli.CONTROLLERS), help="comma-separated controller variants")
     cli.add_study_options(p, ("loss_threshold",))
     p.add_argument("--inner-gain", type=float, default=10.0, help="K (1/s) of the inner velocity loop")
@@ -107,6 +111,7 @@ def validate(a):
     if len(set(errors)) != len(errors):
         raise cli.UsageError(f"--errors must not repeat a value, got {a.errors!r}")
     groups = cli.name_list("--groups", a.groups, tuple(params.GROUPS))
+    a.held_error = cli.param_error(params.RIGID_BODY if a.held.strip() == "rigid_body" else a.held, "--held")
     controllers = cli.name_list("--controllers", a.controllers, cli.CONTROLLERS)
     cli.number("--inner-gain", a.inner_gain, lo=0.0, hi=40.0, lo_open=True)  # 2 substeps / T (RK4 stability)
     cli.number("--obs-gain", a.obs_gain, lo=0.0, hi=40.0, lo_open=True)  # 2 substeps / T (RK4 stability)
@@ -248,19 +253,21 @@ def main(argv=None):
     configs = {}
     for c in controllers:
         sim, vehicle = sim_config(args, c)
-        configs[c] = montecarlo.MCConfig(sim=sim, param_error=robustness.PARAM_ERROR,
+        configs[c] = montecarlo.MCConfig(sim=sim, param_error=robustness.param_error(groups, args.held_error),
                                          loss_threshold_m=args.loss_threshold, vehicle=vehicle,
                                          loss_after_s=cli.loss_after_s(args))
     tol = check.TOLERANCE[args.dtype]
     n_check = cli.checked_seeds(args.check, args.seeds)
     store = runstore.RunStore.open(args.out, TOOL, options, outputs=OUTPUTS, resume=out_state.resume)
-    n_points = len({tuple(robustness.fractions(g, e)) for g in groups for e in errors})
+    names = robustness.param_error(groups, args.held_error)
+    n_points = len({tuple(robustness.fractions(g, e, args.held_error, names)) for g in groups for e in errors})
     bar = tqdm(total=len(controllers) * n_points * args.seeds, unit="run", disable=args.quiet, desc="margin",
                smoothing=0.05)
     t0 = time.time()
     m = robustness.run_margin(configs, groups, errors, disturbances.parse(args.disturbance),
                               jax.random.key(args.base_seed), args.seeds, args.batch_size, n_check, tol, store,
-                              store.completed() if out_state.resume else (), progress=bar.update)
+                              store.completed() if out_state.resume else (), progress=bar.update,
+                              held=args.held_error)
     bar.close()
     config = run_record(args, options, commit, vehicle, m, time.time() - t0, groups, tol)
     io.write_csv(m.margin, os.path.join(args.out, "margin.csv"))
@@ -285,6 +292,12 @@ def run_record(a, options, commit, vehicle, m, wall, groups, tol):
     n_qps = int(q.n_qps.sum()) if len(q) else 0
     qp_check = dict(n_qps=n_qps, max_err=float(q.max_err.max()) if n_qps else None,
                     n_over_tolerance=int(q.n_over_tolerance.sum()) if len(q) else 0, tolerance=tol)
+    if "n_alloc_qps" in q:  # thrusters: n_qps counts the MPC's and the allocation's QPs
+        qp_check["n_alloc_qps"] = int(q.n_alloc_qps.sum())
+    held = {}
+    if a.held_error:
+        held = dict(held=dict(a.held_error), held_note="held at every point; *_offset names are absolute "
+                    "errors (m) added to xB, yB, zB, the others relative")
     return dict(
         options=options, **cli.provenance(commit), vehicle=vehicle._asdict(), wall_s=wall,
         timing=m.timing, n_runs=m.n_runs,
@@ -292,7 +305,7 @@ def run_record(a, options, commit, vehicle, m, wall, groups, tol):
         loss=f"cross-track error > {a.loss_threshold} m at any step with t >= 5 s, or state outside the envelope "
              f"(non-finite, |pitch| >= pi/2 - 1e-3, error >= 1 km)",
         error_zero="error 0 (nominal plant) is run once per controller and reported for every group",
-        groups={g: list(params.GROUPS[g]) for g in groups}, qp_check=qp_check)
+        groups={g: list(params.GROUPS[g]) for g in groups}, qp_check=qp_check, **held)
 
 
 def report(a, m, config):

@@ -94,6 +94,46 @@ def test_margin_row_and_fractions():
         robustness.fractions("fins", 0.1)
 
 
+def test_held_rigid_body_errors_and_centre_offsets():
+    """The rigid body at measurement accuracy held under a group's sweep: relative sizes on m and b,
+    absolute ones (m) on the centre offsets, the design's names with the offsets only where it needs them."""
+    held = params.parse_param_error(params.RIGID_BODY)
+    assert held == (("m", 0.02), ("b", 0.02), ("xB_offset", 0.01), ("yB_offset", 0.01), ("zB_offset", 0.01))
+    assert robustness.param_error(["hydrodynamic"]) is robustness.PARAM_ERROR  # old designs draw as before
+    names = robustness.param_error(["hydrodynamic"], held)
+    assert [n for n, _ in names] == list(params.PERTURBABLE) + list(params.OFFSETS)
+    f = dict(zip([n for n, _ in names], robustness.fractions("hydrodynamic", 0.3, held, names)))
+    assert {n for n, x in f.items() if x == 0.3} == set(params.GROUPS["hydrodynamic"])
+    assert f["m"] == f["b"] == 0.02 and f["zB_offset"] == 0.01 and f["xB"] == 0.0
+    assert robustness.fractions("restoring", 0.5, held, names)[list(f).index("m")] == 0.5  # the group wins
+    with pytest.raises(ValueError, match="not perturbed"):
+        robustness.fractions("cob_offset", 0.01)  # the old names have no offsets
+
+
+def test_offsets_are_added_and_leave_the_relative_draws_alone():
+    """``draw_scales``: without offsets exactly 1 + e U(-1, 1) of the key (the draws of every earlier
+    study); with them the relative draws unchanged and each offset e U' from the key folded with 1,
+    which ``perturb`` adds (m) to its centre after the scales."""
+    import jax
+
+    key = jax.random.key(7)
+    rel = params.parse_param_error("added_mass=0.3,zB=0.5")
+    u = jax.random.uniform(key, (len(rel),), minval=-1.0, maxval=1.0)
+    np.testing.assert_array_equal(montecarlo.draw_scales(key, rel), 1.0 + jnp.asarray([0.3] * 6 + [0.5]) * u)
+    both = params.parse_param_error("added_mass=0.3,zB=0.5,cob_offset=0.01")
+    d = np.asarray(montecarlo.draw_scales(key, both))
+    np.testing.assert_array_equal(d[:7], montecarlo.draw_scales(key, rel))
+    u_off = jax.random.uniform(jax.random.fold_in(key, 1), (3,), minval=-1.0, maxval=1.0)
+    np.testing.assert_array_equal(d[7:], 0.01 * np.asarray(u_off))
+    assert np.all(np.abs(d[7:]) <= 0.01) and np.all(d[7:] != 0.0)
+    p = montecarlo.perturb(params.FALCON, both, d)
+    assert p.zB == params.FALCON.zB * d[6] + d[9]  # scaled, then offset
+    assert (p.xB, p.yB) == (params.FALCON.xB + d[7], params.FALCON.yB + d[8])
+    assert p.X_dvx == params.FALCON.X_dvx * d[0] and p.m == params.FALCON.m
+    with pytest.raises(ValueError, match="last"):
+        montecarlo.draw_scales(key, both[::-1])
+
+
 def test_cli_names_match_the_package():
     sys.path.insert(0, os.path.join(ROOT, "experiments"))
     import robustness as script
@@ -105,13 +145,14 @@ def test_cli_names_match_the_package():
 
 
 def test_cli_tiny_margin_run_end_to_end(tmp_path):
-    """One controller (the attitude variant: attitude-dependent H), two groups, errors 0 and 20 %, 3 seeds,
-    24 steps (one compile): the CSV columns of the issue, intervals equal scipy's for the same counts,
-    per-seed rows agree with margin.csv, error 0 run once and shared, QPs checked against ProxSuite."""
+    """One controller (the attitude variant: attitude-dependent H), two groups, errors 0 and 20 % with the
+    rigid body held at measurement accuracy, 3 seeds, 24 steps (one compile): the CSV columns of the issue,
+    intervals equal scipy's for the same counts, per-seed rows agree with margin.csv, error 0 run once and
+    shared, QPs checked against ProxSuite."""
     out = tmp_path / "rob"
     r = subprocess.run([sys.executable, SCRIPT, "--seeds", "3", "--errors", "0.2,0", "--groups", "added_mass,all",
                         "--controllers", "attitude", "--steps", "24", "--batch-size", "2", "--check", "1",
-                        "--quiet", "--out", str(out)],
+                        "--held", "rigid_body", "--quiet", "--out", str(out)],
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     m = pd.read_csv(out / "margin.csv")
@@ -137,12 +178,15 @@ def test_cli_tiny_margin_run_end_to_end(tmp_path):
     assert (qpc.n_qps == 24).all() and qpc.max_err.max() <= 1e-6  # seed 0 kept the path at every point
     assert cfg["qp_check"]["n_qps"] == 3 * 24  # the error-0 run's QPs once, not once per group
     assert "Wilson" in cfg["interval"]
+    assert cfg["held"] == dict(params.parse_param_error(params.RIGID_BODY))  # held at every point, error 0 too
     assert (out / "margin.png").exists() and not (out / "batches").exists()
 
 
 @pytest.mark.parametrize("args, needle", [
     (["--errors", "0,1.5"], "--errors"),
     (["--groups", "fins"], "--groups"),
+    (["--held", "rigid=0.02"], "--held"),
+    (["--held", "cob_offset=1.5"], "--held"),
     (["--controllers", "pid"], "--controllers"),
     (["--loss-threshold", "0"], "--loss-threshold"),
     (["--seeds", "0"], "--seeds"),
@@ -162,3 +206,45 @@ def test_controller_option_of_the_other_clis(tmp_path, script):
     r = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", script), "--controller", "pid",
                         "--out", str(out)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--controller" in r.stderr and not out.exists()
+
+
+def _fake_run(folder, vehicle, actuators, sensors, held=None, tol=1e-6):
+    """A finished robustness.py run's three files, with made-up numbers."""
+    folder.mkdir()
+    cfg = dict(options=dict(vehicle=vehicle, actuators=actuators, sensors=sensors))
+    if held:
+        cfg["held"] = held
+    (folder / "config.json").write_text(json.dumps(cfg))
+    rows = [dict(controller="dob", group="hydrodynamic", error=e, n_seeds=4, lost_fraction=k / 4,
+                 lost_ci95_low=0.0, lost_ci95_high=0.5, time_to_loss_median_s=float("nan"),
+                 cte_mean_median_m=0.5 + e) for e, k in ((0.0, 0), (0.5, 1))]
+    pd.DataFrame(rows, columns=list(robustness.MARGIN_COLUMNS)).to_csv(folder / "margin.csv", index=False)
+    pd.DataFrame([dict(controller="dob", group="hydrodynamic", error=0.5, n_qps=100, max_err=2e-6,
+                       n_over_tolerance=3, tolerance=tol),
+                  dict(controller="dob", group="hydrodynamic", error=0.0, n_qps=200, max_err=1e-9,
+                       n_over_tolerance=0, tolerance=tol)]).to_csv(folder / "qp_check.csv", index=False)
+
+
+def test_margin_table_joins_runs_with_their_hardware(tmp_path, capsys):
+    """experiments/margin_table.py: each run's rows with its vehicle, actuators and sensing, the QP counts
+    matched to their point (not to their row order); runs that hold different errors, or a folder that
+    is not a run, refused with one line and no file."""
+    sys.path.insert(0, os.path.join(ROOT, "experiments"))
+    import margin_table
+
+    _fake_run(tmp_path / "a", "bluerov2_heavy", "thrusters", "default", held={"m": 0.02})
+    _fake_run(tmp_path / "b", "falcon", "ideal", "perfect", held={"m": 0.02})
+    out = tmp_path / "t" / "margin.csv"
+    assert margin_table.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    t = pd.read_csv(out)
+    assert list(t.columns) == list(margin_table.COLUMNS)
+    assert list(t.vehicle) == ["bluerov2_heavy"] * 2 + ["falcon"] * 2 and list(t.sensing[:2]) == ["default"] * 2
+    assert list(t.n_qps_checked) == [200, 100] * 2 and list(t["n_qps_over_1e-6"]) == [0, 3] * 2
+    assert list(t.lost_fraction) == [0.0, 0.25] * 2
+    _fake_run(tmp_path / "c", "falcon", "ideal", "perfect")
+    for args, needle in (([str(tmp_path / "a"), str(tmp_path / "c")], "different errors"),
+                         ([str(tmp_path / "a"), str(tmp_path / "nowhere")], "no config.json")):
+        bad = tmp_path / "bad.csv"
+        with pytest.raises(SystemExit) as e:
+            margin_table.main([*args, "--out", str(bad)])
+        assert e.value.code == 2 and needle in capsys.readouterr().err and not bad.exists()
