@@ -42,7 +42,8 @@ def build_parser():
     p.add_argument("--param-error", default=DEFAULT_PARAM_ERROR,
                    help="relative plant-coefficient errors, uniform +-fraction, e.g. added_mass=0.2,damping=0.3; "
                         "groups: added_mass, linear_damping, quadratic_damping, damping, mass, buoyancy, cob, "
-                        "restoring, all, or any coefficient name; 'none' for the nominal plant")
+                        "restoring, hydrodynamic, all, or any coefficient name; cob_offset=0.01 (or xB_offset, "
+                        "...) adds an absolute +-0.01 m to the centre of buoyancy; 'none' for the nominal plant")
     cli.add_study_options(p, ("dtype", "qp_iters"))
     p.add_argument("--check", default="all",
                    help="ProxSuite check: 'all' QPs, K = all QPs of the first K seeds, or 'none' "
