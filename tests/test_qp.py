@@ -147,6 +147,39 @@ def test_warm_start_at_solution_is_kept(batch):
     np.testing.assert_allclose(np.asarray(r.x), np.asarray(res.x[3]), atol=1e-10)
 
 
+def _stepped(q, s, warm):
+    """``solve`` by hand through the public steps: prepare, init, update by chunks, finish."""
+    sp = qp.prepare(q, s)
+    k, n_chunks = qp.chunk(s, warm is not None)
+    state = qp.init(sp, s, warm)
+    for _ in range(n_chunks):  # the fixed schedule (early_exit=False): every chunk, unrolled here
+        state = qp.update(sp, s, state, k)
+    return qp.finish(sp, s, state)
+
+
+_stepped_jit = jax.jit(_stepped, static_argnums=1)
+
+
+def test_public_steps_give_solves_answer(batch):
+    """init / update / finish, stepped in Python inside one jit, against ``solve``'s loop (the same
+    arithmetic: every Result field equal to rounding, 1e-12), from a warm start away from the optimum;
+    ``run`` is ``solve``; every status has its message."""
+    qps, res = batch
+    s = SETTINGS._replace(early_exit=False)
+    q = qp.QP(*map(jnp.asarray, qps[5]))
+    warm = qp.Warm(0.5 * res.x[5], 0.5 * res.y_box[5], 0.5 * res.y_c[5])
+    a, b = _solve(q, s, warm), _stepped_jit(q, s, warm)
+    for name in qp.Result._fields:
+        np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=0, atol=1e-12,
+                                   err_msg=name)
+    assert bool(b.polished) and int(b.iters) == s.iters  # the whole schedule ran, a polish was accepted
+    r = jax.jit(qp.run, static_argnums=1)(q, SETTINGS, warm)
+    np.testing.assert_array_equal(np.asarray(r.x), np.asarray(_solve(q, SETTINGS, warm).x))
+    assert [int(c) for c in qp.Status] == [qp.SOLVED, qp.MAX_ITER, qp.RELAXED, qp.INFEASIBLE]
+    assert all(qp.Status(c).message == qp.MESSAGES[c] for c in qp.Status)
+    assert qp.Status(int(res.status[0])) is qp.Status.SOLVED and qp.STATUS_NAMES[qp.RELAXED] == "relaxed"
+
+
 def test_same_result_without_jit():
     rng = np.random.default_rng(5)
     d = random_qp(rng, n=6, m=4)
