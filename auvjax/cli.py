@@ -242,7 +242,13 @@ STUDY_OPTIONS = {
                                  "default_x4 (their noise doubled, quadrupled) or a [sensors] file PATH.toml; "
                                  "dynamic plant"),
 }
-HARDWARE = ("actuators", "allocation", "thruster_fault", "fault_mode", "fault_aware", "time_scale", "sensors")
+STUDY_OPTIONS["filter_angular_noise"] = (
+    1.0, float, "EKF with --sensors: its process noise on the angular accelerations times this (1: the default "
+                "tuning); above 1 the filter follows unmodelled moments such as a centre-of-buoyancy error "
+                "(docs/robustness.md)")
+HARDWARE = ("actuators", "allocation", "thruster_fault", "fault_mode", "fault_aware", "time_scale", "sensors",
+            "filter_angular_noise")
+MAX_NOISE_SCALE = 1e8
 ACTUATORS = ("ideal", "thrusters")
 ALLOCATIONS = ("qp", "pinv")  # allocation.METHODS (a test keeps them equal)
 
@@ -313,6 +319,11 @@ def hardware(a) -> None:
         number("--time-scale", _float("--time-scale", a.time_scale), lo=0.0, hi=MAX_TIME_SCALE, lo_open=True)
     if "sensors" in vars(a):
         check_sensors(a)
+    if "filter_angular_noise" in vars(a):
+        number("--filter-angular-noise", a.filter_angular_noise, lo=0.0, hi=MAX_NOISE_SCALE, lo_open=True)
+        if a.filter_angular_noise != 1.0 and getattr(a, "sensors", "perfect") == "perfect":
+            raise UsageError(f"--filter-angular-noise {a.filter_angular_noise:g} needs --sensors (perfect sensing "
+                             "has no filter)")
     if a.actuators == "ideal":
         for opt, val, default in (("--thruster-fault", a.thruster_fault, "none"), ("--time-scale", a.time_scale, "1")):
             if val == "feasible" or (opt == "--thruster-fault" and val != default):
@@ -418,6 +429,11 @@ def study_config(a, **overrides):
         kw["mpc"] = actuators.top_speed_mpc(kw["actuators"], p, kw["mpc"])
     if getattr(a, "sensors", "perfect") != "perfect":
         kw["sensing"] = sensor_config(a)
+        k = getattr(a, "filter_angular_noise", 1.0)
+        if k != 1.0:  # 1: the default tuning, unchanged
+            from auvjax import estimator
+
+            kw["est_noise"] = estimator.angular_noise(estimator.ProcessNoise(), k)
     kw.update(overrides)
     return closedloop.SimConfig(**kw), p
 

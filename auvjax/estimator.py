@@ -72,6 +72,14 @@ class ProcessNoise(NamedTuple):
     q_c: tuple = (2.5e-4,) * 3  # (m/s)^2/s
 
 
+def angular_noise(q: ProcessNoise, k: float) -> ProcessNoise:
+    """q with its noise on the angular accelerations (q_v's last three) times k. The default density,
+    1e-5 (rad/s^2)^2 s, lets the filter's angular rate wander by about 3e-3 rad/s in a second; a 1 cm
+    centre-of-buoyancy error on the BlueROV2 Heavy is an unmodelled angular acceleration of about
+    3 rad/s^2 (1.3 N m over 0.37-0.45 kg m^2 with added inertia; docs/robustness.md)."""
+    return q._replace(q_v=tuple(q.q_v[:3]) + tuple(float(k) * float(x) for x in q.q_v[3:]))
+
+
 def matched_water_noise(q: ProcessNoise, dist, T: float) -> ProcessNoise:
     """q with the water velocity's noise matched to the random disturbance (eq. 61): it redraws the water
     velocity every period T with std sigma_i, so the filter lets c move by sigma_i per period, q_c,i =

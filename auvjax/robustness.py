@@ -39,7 +39,8 @@ def param_error(groups, held=()) -> tuple:
 def fractions(group: str, error: float, held=(), names=PARAM_ERROR) -> np.ndarray:
     """The error sizes of a margin point, one per name of ``names`` (a ``param_error``): ``error`` on the
     group's coefficients, each held item's size (``params.parse_param_error``'s items, e.g. of
-    ``params.RIGID_BODY``) on its own, 0 elsewhere; the group wins where both name a coefficient."""
+    ``params.RIGID_BODY``) on its own, 0 elsewhere; where both name a coefficient, the larger size (a
+    held error is a floor: error 0 is then the same held-only plant for every group)."""
     if group not in params.GROUPS:
         raise ValueError(f"group must be one of {sorted(params.GROUPS)}, got {group!r}")
     if not 0.0 <= error < 1.0:
@@ -48,7 +49,7 @@ def fractions(group: str, error: float, held=(), names=PARAM_ERROR) -> np.ndarra
     missing = (members | set(sizes)) - {n for n, _ in names}
     if missing:
         raise ValueError(f"names {sorted(missing)} are not perturbed by this design (robustness.param_error)")
-    return np.array([error if name in members else sizes.get(name, 0.0) for name, _ in names])
+    return np.array([max(error if name in members else 0.0, sizes.get(name, 0.0)) for name, _ in names])
 
 
 def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:

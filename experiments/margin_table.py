@@ -3,7 +3,8 @@
 Reads each RUN folder's margin.csv, qp_check.csv and config.json (written by experiments/robustness.py)
 and writes one CSV with the columns vehicle, actuators, sensing, controller, group, error, n_seeds,
 lost_fraction, lost_ci95_low, lost_ci95_high, cte_mean_median_m, n_qps_checked, n_qps_over_1e-6:
-the vehicle, --actuators and --sensors of each run from its config.json, the counts of QPs checked
+the vehicle, --actuators and --sensors (with --filter-angular-noise where it is not 1) of each run from its
+config.json, the counts of QPs checked
 against ProxSuite (the MPC's and, with thrusters, the allocation's) and of those more than 1e-6 away.
 Held errors (--held) are part of a run's identity: runs with different held errors are refused.
 
@@ -68,7 +69,11 @@ def table(runs):
         else:
             m = margin.assign(n_qps=0, n_over_tolerance=0)
         m = m.fillna({"n_qps": 0, "n_over_tolerance": 0})
-        parts.append(m.assign(vehicle=opts["vehicle"], actuators=opts["actuators"], sensing=opts["sensors"],
+        sensing = opts["sensors"]
+        k = opts.get("filter_angular_noise", 1.0)
+        if k != 1.0:  # the filter's tuning is part of the sensing
+            sensing = f"{sensing}, filter angular noise x{k:g}"
+        parts.append(m.assign(vehicle=opts["vehicle"], actuators=opts["actuators"], sensing=sensing,
                               n_qps_checked=m.n_qps.astype(int), **{"n_qps_over_1e-6": m.n_over_tolerance.astype(int)}))
     return pd.concat(parts, ignore_index=True)[list(COLUMNS)]
 

@@ -105,7 +105,10 @@ def test_held_rigid_body_errors_and_centre_offsets():
     f = dict(zip([n for n, _ in names], robustness.fractions("hydrodynamic", 0.3, held, names)))
     assert {n for n, x in f.items() if x == 0.3} == set(params.GROUPS["hydrodynamic"])
     assert f["m"] == f["b"] == 0.02 and f["zB_offset"] == 0.01 and f["xB"] == 0.0
-    assert robustness.fractions("restoring", 0.5, held, names)[list(f).index("m")] == 0.5  # the group wins
+    m = list(f).index("m")
+    assert robustness.fractions("restoring", 0.5, held, names)[m] == 0.5  # the larger size
+    np.testing.assert_array_equal(robustness.fractions("all", 0.0, held, names),  # error 0: held only, any group
+                                  robustness.fractions("added_mass", 0.0, held, names))
     with pytest.raises(ValueError, match="not perturbed"):
         robustness.fractions("cob_offset", 0.01)  # the old names have no offsets
 
@@ -187,6 +190,8 @@ def test_cli_tiny_margin_run_end_to_end(tmp_path):
     (["--groups", "fins"], "--groups"),
     (["--held", "rigid=0.02"], "--held"),
     (["--held", "cob_offset=1.5"], "--held"),
+    (["--filter-angular-noise", "100"], "needs --sensors"),
+    (["--filter-angular-noise", "0", "--sensors", "default"], "--filter-angular-noise"),
     (["--controllers", "pid"], "--controllers"),
     (["--loss-threshold", "0"], "--loss-threshold"),
     (["--seeds", "0"], "--seeds"),
@@ -208,10 +213,10 @@ def test_controller_option_of_the_other_clis(tmp_path, script):
     assert r.returncode == 2 and "--controller" in r.stderr and not out.exists()
 
 
-def _fake_run(folder, vehicle, actuators, sensors, held=None, tol=1e-6):
+def _fake_run(folder, vehicle, actuators, sensors, held=None, tol=1e-6, k=1.0):
     """A finished robustness.py run's three files, with made-up numbers."""
     folder.mkdir()
-    cfg = dict(options=dict(vehicle=vehicle, actuators=actuators, sensors=sensors))
+    cfg = dict(options=dict(vehicle=vehicle, actuators=actuators, sensors=sensors, filter_angular_noise=k))
     if held:
         cfg["held"] = held
     (folder / "config.json").write_text(json.dumps(cfg))
@@ -233,12 +238,13 @@ def test_margin_table_joins_runs_with_their_hardware(tmp_path, capsys):
     import margin_table
 
     _fake_run(tmp_path / "a", "bluerov2_heavy", "thrusters", "default", held={"m": 0.02})
-    _fake_run(tmp_path / "b", "falcon", "ideal", "perfect", held={"m": 0.02})
+    _fake_run(tmp_path / "b", "falcon", "ideal", "perfect", held={"m": 0.02}, k=100.0)
     out = tmp_path / "t" / "margin.csv"
     assert margin_table.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
     t = pd.read_csv(out)
     assert list(t.columns) == list(margin_table.COLUMNS)
-    assert list(t.vehicle) == ["bluerov2_heavy"] * 2 + ["falcon"] * 2 and list(t.sensing[:2]) == ["default"] * 2
+    assert list(t.vehicle) == ["bluerov2_heavy"] * 2 + ["falcon"] * 2
+    assert list(t.sensing) == ["default"] * 2 + ["perfect, filter angular noise x100"] * 2
     assert list(t.n_qps_checked) == [200, 100] * 2 and list(t["n_qps_over_1e-6"]) == [0, 3] * 2
     assert list(t.lost_fraction) == [0.0, 0.25] * 2
     _fake_run(tmp_path / "c", "falcon", "ideal", "perfect")
@@ -248,3 +254,22 @@ def test_margin_table_joins_runs_with_their_hardware(tmp_path, capsys):
         with pytest.raises(SystemExit) as e:
             margin_table.main([*args, "--out", str(bad)])
         assert e.value.code == 2 and needle in capsys.readouterr().err and not bad.exists()
+
+
+def test_filter_angular_noise_reaches_the_filter_and_nothing_else():
+    """--filter-angular-noise K: the EKF's process noise on the three angular accelerations times K, the
+    rest of its tuning as it was; K = 1 leaves the configuration exactly the default one."""
+    from auvjax import estimator
+
+    sys.path.insert(0, os.path.join(ROOT, "experiments"))
+    import robustness as script
+
+    def sim_of(*extra):
+        a = script.build_parser().parse_args(["--vehicle", "bluerov2_heavy", "--sensors", "default", *extra])
+        script.validate(a)
+        return script.sim_config(a, "dob")[0]
+
+    base, q = estimator.ProcessNoise(), sim_of("--filter-angular-noise", "100").est_noise
+    assert q.q_v[:3] == base.q_v[:3] and q.q_v[3:] == tuple(100.0 * x for x in base.q_v[3:])
+    assert (q.q_s, q.q_b, q.q_c) == (base.q_s, base.q_b, base.q_c)
+    assert sim_of() == sim_of("--filter-angular-noise", "1") and sim_of().est_noise == base
