@@ -160,7 +160,8 @@ def run_margin(configs: dict, groups, errors, dist, base_key, n_seeds: int, batc
 
             def checks(b=b, res=res, todo=todo):
                 b["check_err"] = montecarlo.check_runs(cfg.sim, res, todo).reshape(-1)
-                if res.thrusters is not None:  # the allocation QPs as well (none for "pinv")
+                act = cfg.sim.actuators
+                if act is not None and act.allocation == "qp":  # the allocation QPs as well ("pinv" has none)
                     b["alloc_check_err"] = montecarlo.check_alloc_runs(cfg.sim, res, todo).reshape(-1)
             return b, checks
 
@@ -169,8 +170,6 @@ def run_margin(configs: dict, groups, errors, dist, base_key, n_seeds: int, batc
             parts = [done[bt.key] for bt in plan if frac_of[bt.key] == frac]
             cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
             alloc = cat.pop("alloc_check_err")
-            if configs[c].sim.actuators is not None and configs[c].sim.actuators.allocation == "pinv":
-                alloc = np.zeros(0)  # pinv has no QP: check_alloc_runs' zeros are not checks
             errs = np.concatenate([cat.pop("check_err"), alloc])  # the MPC's QPs, then the allocation's
             for g, e in members:
                 margin.append(margin_row(c, g, e, cat["lost"], cat["time_to_loss"], cat["cte_mean"]))

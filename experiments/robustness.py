@@ -250,16 +250,16 @@ def main(argv=None):
 
     from auvjax import check, disturbances, io, montecarlo, robustness, runstore
 
+    names = robustness.param_error(groups, args.held_error)
     configs = {}
     for c in controllers:
         sim, vehicle = sim_config(args, c)
-        configs[c] = montecarlo.MCConfig(sim=sim, param_error=robustness.param_error(groups, args.held_error),
+        configs[c] = montecarlo.MCConfig(sim=sim, param_error=names,
                                          loss_threshold_m=args.loss_threshold, vehicle=vehicle,
                                          loss_after_s=cli.loss_after_s(args))
     tol = check.TOLERANCE[args.dtype]
     n_check = cli.checked_seeds(args.check, args.seeds)
     store = runstore.RunStore.open(args.out, TOOL, options, outputs=OUTPUTS, resume=out_state.resume)
-    names = robustness.param_error(groups, args.held_error)
     n_points = len({tuple(robustness.fractions(g, e, args.held_error, names)) for g in groups for e in errors})
     bar = tqdm(total=len(controllers) * n_points * args.seeds, unit="run", disable=args.quiet, desc="margin",
                smoothing=0.05)
