@@ -99,11 +99,14 @@ class ArgumentParser(argparse.ArgumentParser):
     ``--config PATH`` (unless ``config=False``) reads any of the parser's options from a TOML file
     (``seeds = 100``, ``param-error = "all=0.2"``: long names, '-' or '_') or from a run's
     ``config.json`` (its ``options``, so ``--config run/config.json`` repeats the run); flags on the command
-    line override the file, and an unknown key is refused like an unknown flag.
+    line override the file, and an unknown key is refused like an unknown flag. ``derived`` names the
+    values a script computes from its options and records beside them in its config.json: a run's JSON
+    may hold them, and they are left out (the script derives them again).
     """
 
-    def __init__(self, *args, config: bool = True, **kwargs):
+    def __init__(self, *args, config: bool = True, derived: tuple[str, ...] = (), **kwargs):
         super().__init__(*args, **kwargs)
+        self.derived = tuple(derived)
         if config:
             self.add_argument("--config", default=None, metavar="PATH",
                               help="study file: options as TOML keys (or a run's config.json); flags given here "
@@ -135,6 +138,12 @@ class ArgumentParser(argparse.ArgumentParser):
                 doc = doc.get("options", doc) if isinstance(doc, dict) else doc
                 if isinstance(doc, dict):
                     doc.pop("cmd", None)  # sensitivity's subcommand: given on the command line
+                    for k in self.derived:
+                        doc.pop(k, None)
+                    # a comma-separated option the script recorded as its list (``name_list``)
+                    doc = {k: ",".join(map(str, v)) if isinstance(v, list) and all(isinstance(x, (str, int, float))
+                                                                                     for x in v) else v
+                           for k, v in doc.items()}
             else:
                 doc = io.tomllib.loads(raw.decode())
         except (ValueError, UnicodeDecodeError) as e:
@@ -747,18 +756,39 @@ def provenance(commit: str | None = None) -> dict:
         except PackageNotFoundError:
             return "unknown"
 
-    return dict(git_commit=commit or git_commit(),
+    commit = commit or git_commit()
+    return dict(git_commit=commit, git_clean=_CLEAN_AT.get(commit, git_clean()),
                 versions=dict(python=platform.python_version(), jax=jax.__version__,
                               **{n: ver(n) for n in ("numpy", "proxsuite", "pandas", "SALib")}),
                 device=str(jax.devices()[0]), machine=f"{platform.machine()}, {os.cpu_count()} CPUs")
 
 
-def git_commit() -> str:
-    """The checkout's HEAD commit, recorded in every run's config ("unknown" outside git)."""
+def git_clean(folder: str | None = None) -> bool | None:
+    """Whether the tracked files of the checkout (holding ``folder``, default this package) equal its HEAD
+    commit; None outside git. A run of a dirty tree is not the commit it records."""
     import subprocess
 
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                              cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or "unknown"
+        r = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                           text=True, timeout=10, cwd=folder or os.path.dirname(os.path.abspath(__file__)))
     except Exception:
-        return "unknown"
+        return None
+    return None if r.returncode else not r.stdout.strip()
+
+
+_CLEAN_AT: dict[str, bool | None] = {}  # commit -> git_clean() when git_commit() first read it (a run's start)
+
+
+def git_commit() -> str:
+    """The checkout's HEAD commit, recorded in every run's config ("unknown" outside git); whether the
+    tree was clean then goes with it into ``provenance``."""
+    import subprocess
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                                cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or "unknown"
+    except Exception:
+        commit = "unknown"
+    if commit not in _CLEAN_AT:
+        _CLEAN_AT[commit] = git_clean()
+    return commit

@@ -38,7 +38,7 @@ CONFIG = "reproduce_paper_config.json"
 def parse_args(argv=None):
     """Options, all checked before any work or file (one line on stderr, exit 2)."""
     p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-                           formatter_class=argparse.RawDescriptionHelpFormatter)
+                           derived=("readings",), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seed", type=int, default=0, help="seed of the random disturbance realisation of the tables")
     p.add_argument("--bounds", default=",".join(READINGS),
                    help="comma-separated readings of the velocity bounds: linear (the three linear-velocity "

@@ -46,6 +46,7 @@ OUTPUTS = ("margin.csv", "per_seed.csv", "qp_check.csv", "config.json", "margin.
 def build_parser():
     f = argparse.ArgumentDefaultsHelpFormatter
     p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                           derived=("held_error", "mechanism_names"),
                            formatter_class=lambda prog: f(prog, max_help_position=32))
     cli.add_study_options(p, ("seeds", "base_seed"), seeds=100, seeds_help="seeds per (controller, group, error) point")
     p.add_argument("--errors", default=ERRORS, help="comma-separated relative error sizes e (fractions in [0, 1))")

@@ -1,0 +1,277 @@
+"""Committed results that prove themselves: re-run a slice of each from its own config.json, compare rows.
+
+For every result under results/ that a study script wrote (a folder with config.json, or a
+sensitivity design's <design>_config.json, or reproduce_paper_config.json), run the same script again
+with `--config` pointing at that file, so with the options it was made with, narrowed to a slice:
+
+    monte_carlo   the first --seeds seeds                       per_seed.csv, by seed
+    robustness    --seeds seeds of one point (dob or the first   per_seed.csv, by controller, group,
+                  controller, the first group, the largest       error, seed
+                  error up to 0.3)
+    estimation    --seeds seeds of one point (the first          per_seed.csv, by vehicle, controller,
+                  vehicle and controller, a sensed level)        actuators, sensing, seed
+    sensitivity   oat: one coefficient (X_dvx), all its seeds    oat.csv, by parameter, scale
+                  grad: one coefficient (X_dvx)                  gradients.csv, by parameter
+                  sobol: the first 2 (D + 1) sample rows          sobol_sample.csv, row by row
+    reproduce     the kinematic plant, the linear reading        table2.csv, table3.csv, table_readings.csv
+    margin table  the real-hardware margin.csv from its runs     margin.csv, whole file (no simulation)
+
+Each compared row must be byte for byte the committed row (the header too). A result is
+"reproduced" when every row of its slice is, "differs" when one is not (the report names the first
+column that differs and the largest relative difference), "failed" when the script did not finish.
+Benchmarks and solver anchors are timings and are not re-run. --quick runs the cheap slices (the
+margin table and the main job's first seeds); it is part of the test suite. Exit 0 only when every
+result run is reproduced.
+
+    python experiments/verify_results.py --out results/verify_results.csv
+    python experiments/verify_results.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import glob
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+from auvjax import cli
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MAIN_JOB = "results/monte_carlo/raster_random_dynamic_damping0p05_float64_s1000"
+MARGIN = "results/robustness/real/margin.csv"
+NOT_RE_RUN = ("results/benchmark.csv", "results/benchmark_kinematic", "results/qp_anchors.csv",
+              "results/thrusters/hardware_split.json")  # timings: measured, not reproducible byte for byte
+ROBUSTNESS_ERROR = 0.3  # a margin slice: the largest listed error up to this (dob where it was run)
+OAT_GRAD_PARAM = "X_dvx"  # the coefficient of the sensitivity slices (the largest OAT range of the paper's loop)
+REPORT_COLUMNS = ("result", "tool", "slice", "table", "rows_compared", "rows_identical", "outcome", "detail", "wall_s")
+
+
+@dataclasses.dataclass(frozen=True)
+class Slice:
+    """One result and how to re-run part of it: the script, its extra flags, the tables and their row keys."""
+
+    result: str  # the committed folder or config file, relative to the checkout
+    tool: str  # the script (experiments/<tool>.py) or "margin_table"
+    describe: str
+    argv: tuple[str, ...]  # after the script's name; OUT stands for the slice's output folder
+    tables: tuple[tuple[str, str, tuple[str, ...]], ...]  # (committed CSV, CSV written in OUT, key columns)
+    quick: bool = False
+
+    @property
+    def config(self) -> str | None:
+        """The committed config the slice is run from (None for the margin table)."""
+        return self.argv[self.argv.index("--config") + 1] if "--config" in self.argv else None
+
+
+def _options(config: str) -> dict:
+    with open(os.path.join(ROOT, config)) as fh:
+        return json.load(fh)["options"]
+
+
+def _tool(folder: str) -> str | None:
+    """The script that wrote a run folder: run.json's tool, else (older runs) what its config.json holds."""
+    run = os.path.join(ROOT, folder, "run.json")
+    if os.path.isfile(run):
+        with open(run) as fh:
+            return json.load(fh).get("tool")
+    with open(os.path.join(ROOT, folder, "config.json")) as fh:
+        config = json.load(fh)
+    return "robustness" if "error_zero" in config else ("monte_carlo" if "n_lost" in config else None)
+
+
+def _first(text: str) -> str:
+    return str(text).split(",")[0].strip()
+
+
+def slices(seeds: int) -> list[Slice]:
+    """Every committed result's slice, in a fixed order (the main job first)."""
+    out = []
+    folders = sorted(os.path.relpath(os.path.dirname(p), ROOT)
+                     for p in glob.glob(os.path.join(ROOT, "results", "**", "config.json"), recursive=True))
+    folders.sort(key=lambda f: f != MAIN_JOB)
+    for folder in folders:
+        cfg = os.path.join(folder, "config.json")
+        opts, tool = _options(cfg), _tool(folder)
+        common = ("--config", cfg, "--seeds", str(seeds), "--batch-size", str(seeds), "--quiet", "--no-figures",
+                  "--out", "OUT")
+        per_seed = os.path.join(folder, "per_seed.csv")
+        if tool == "monte_carlo":
+            out.append(Slice(folder, tool, f"seeds {opts.get('seed_start', 0)}..+{seeds}", common,
+                             ((per_seed, "per_seed.csv", ("seed",)),), quick=folder == MAIN_JOB))
+        elif tool == "robustness":
+            errors = [float(e) for e in str(opts["errors"]).split(",")]
+            err = max(e for e in errors if e <= ROBUSTNESS_ERROR or e == min(errors))
+            names = [c.strip() for c in str(opts["controllers"]).split(",")]
+            ctrl = "dob" if "dob" in names else names[0]
+            point = ("--controllers", ctrl, "--groups", _first(opts["groups"]), "--errors", repr(err))
+            out.append(Slice(folder, tool, f"{ctrl}, {_first(opts['groups'])}, error {err:g}, "
+                             f"{seeds} seeds", common + point,
+                             ((per_seed, "per_seed.csv", ("controller", "group", "error", "seed")),)))
+        elif tool == "estimation":
+            levels = [x.strip() for x in str(opts["sensing"]).split(",")]
+            level = next((x for x in levels if x != "perfect"), levels[0])
+            point = ("--vehicles", _first(opts["vehicles"]), "--controllers", _first(opts["controllers"]),
+                     "--sensing", level)
+            out.append(Slice(folder, tool, f"{_first(opts['vehicles'])}, {_first(opts['controllers'])}, {level}, "
+                             f"{seeds} seeds", common + point,
+                             ((per_seed, "per_seed.csv", ("vehicle", "controller", "actuators", "sensing", "seed")),)))
+    for cfg in sorted(glob.glob(os.path.join(ROOT, "results", "**", "*_config.json"), recursive=True)):
+        cfg = os.path.relpath(cfg, ROOT)
+        folder, name = os.path.split(cfg)
+        design = name[: -len("_config.json")]
+        if design == "reproduce_paper":
+            argv = ("--config", cfg, "--plants", "kinematic", "--bounds", "linear", "--percentile-seeds", "0",
+                    "--quiet", "--no-figures", "--out", "OUT")
+            keys = ("trajectory", "disturbance", "plant", "bounds")
+            tables = tuple((os.path.join(folder, t), t, keys) for t in ("table2.csv", "table3.csv"))
+            out.append(Slice(cfg, "reproduce_paper", "kinematic plant, linear reading", argv,
+                             tables + ((os.path.join(folder, "table_readings.csv"), "table_readings.csv",
+                                        keys + ("window",)),)))
+            continue
+        base = (design, "--config", cfg, "--quiet", "--no-figures", "--out", "OUT")
+        if design == "oat":
+            out.append(Slice(cfg, "sensitivity", f"oat, {OAT_GRAD_PARAM}", base + ("--params", OAT_GRAD_PARAM),
+                             ((os.path.join(folder, "oat.csv"), "oat.csv", ("parameter", "scale")),)))
+        elif design == "grad":
+            out.append(Slice(cfg, "sensitivity", f"grad, {OAT_GRAD_PARAM}", base + ("--params", OAT_GRAD_PARAM),
+                             ((os.path.join(folder, "gradients.csv"), "gradients.csv", ("parameter",)),)))
+        elif design == "sobol":
+            out.append(Slice(cfg, "sensitivity", "sobol, base sample 2", base + ("--n-base", "2"),
+                             ((os.path.join(folder, "sobol_sample.csv"), "sobol_sample.csv", ()),)))
+    runs = [os.path.join("results", "robustness", "real", r) for r in ("bluerov2_heavy", "bluerov2_heavy_filter100",
+                                                                      "falcon")]  # as docs/robustness.md made it
+    if os.path.isfile(os.path.join(ROOT, MARGIN)):
+        out.insert(1, Slice(MARGIN, "margin_table", "from its three runs", (*runs, "--out", "OUT/margin.csv"),
+                            ((MARGIN, "margin.csv", ("*",)),), quick=True))
+    return out
+
+
+def _rows(path: str, keys: tuple[str, ...]):
+    """(header line, {key: line}) of a CSV read as text; keys () number the rows, ("*",) key by the whole line."""
+    with open(path, newline="") as fh:
+        lines = fh.read().splitlines()
+    header, body = lines[0], lines[1:]
+    names = next(csv.reader([header]))
+    idx = [names.index(k) for k in keys if k != "*"]
+    rows = {}
+    for i, line in enumerate(body):
+        if keys == ():
+            rows[i] = line
+        elif keys == ("*",):
+            rows[i] = line
+        else:
+            fields = next(csv.reader([line]))
+            rows[tuple(fields[j] for j in idx)] = line
+    return header, rows
+
+
+def _difference(header: str, a: str, b: str) -> str:
+    """The first column where two rows differ, and the relative difference there when both are numbers."""
+    names = next(csv.reader([header]))
+    for n, x, y in zip(names, next(csv.reader([a])), next(csv.reader([b]))):
+        if x != y:
+            try:
+                fx, fy = float(x), float(y)
+                rel = abs(fx - fy) / max(abs(fx), abs(fy), 1e-300)
+                return f"{n}: {x} against {y} (relative {rel:.1e})"
+            except ValueError:
+                return f"{n}: {x!r} against {y!r}"
+    return "rows differ"
+
+
+def compare(committed: str, written: str, keys: tuple[str, ...]) -> tuple[int, int, str]:
+    """(rows compared, rows identical, detail): every row of ``written`` against the committed row of its key."""
+    h0, ref = _rows(committed, keys)
+    h1, new = _rows(written, keys)
+    if h0 != h1:
+        return 0, 0, "header differs"
+    if not new:
+        return 0, 0, "the slice wrote no rows"
+    same, detail = 0, ""
+    for k, line in new.items():
+        if ref.get(k) == line:
+            same += 1
+        elif not detail:
+            detail = f"row {k}: " + (_difference(h0, ref[k], line) if k in ref else "not in the committed table")
+    return len(new), same, detail
+
+
+def run_slice(s: Slice, work: str) -> dict:
+    """Run one slice in its own process (its own JAX, devices and cache) and compare its tables."""
+    out = os.path.join(work, s.result.replace(os.sep, "+"))
+    os.makedirs(out, exist_ok=True)
+    argv = [a.replace("OUT", out) if a.startswith("OUT") else a for a in s.argv]
+    cmd = [sys.executable, "-m", f"auvjax_experiments.{s.tool}", *argv]
+    t0 = time.time()
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    row = dict(result=s.result, tool=s.tool, slice=s.describe, wall_s=round(time.time() - t0, 1))
+    if r.returncode != 0:
+        last = (r.stderr.strip().splitlines() or ["(no message)"])[-1]
+        return [dict(row, table="", rows_compared=0, rows_identical=0, outcome="failed",
+                     detail=f"exit {r.returncode}: {last}")]
+    rows = []
+    for committed, written, keys in s.tables:
+        n, same, detail = compare(os.path.join(ROOT, committed), os.path.join(out, written), keys)
+        rows.append(dict(row, table=committed, rows_compared=n, rows_identical=same,
+                         outcome="reproduced" if n and same == n else "differs", detail=detail))
+    return rows
+
+
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                           formatter_class=argparse.RawDescriptionHelpFormatter, config=False)
+    p.add_argument("--quick", action="store_true", help="only the cheap slices (the margin table, the main job)")
+    p.add_argument("--seeds", type=int, default=2, help="seeds per slice of a seeded run; default: %(default)s")
+    p.add_argument("--only", default=None, metavar="TEXT", help="only the results whose path contains TEXT")
+    p.add_argument("--list", action="store_true", help="print the slices and exit")
+    p.add_argument("--out", default=None, help="write the report as CSV here")
+    return p
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    with cli.usage_errors(parser):
+        cli.int_range("--seeds", args.seeds, 1, 64)
+        if args.out is not None:
+            cli.writable_folder(os.path.dirname(os.path.abspath(args.out)), "--out")
+    todo = [s for s in slices(args.seeds) if (s.quick or not args.quick) and (args.only is None or args.only in s.result)]
+    if not todo:
+        parser.error("no committed result matches" + (f" --only {args.only!r}" if args.only else ""))
+    if args.list:
+        for s in todo:
+            print(f"{s.result}  [{s.tool}] {s.describe}")
+        return 0
+    report = []
+    with tempfile.TemporaryDirectory(prefix="auvjax-verify-") as work:
+        for i, s in enumerate(todo, 1):
+            rows = run_slice(s, work)
+            report += rows
+            for r in rows:
+                print(f"[{i}/{len(todo)}] {r['outcome']:10s} {r['result']}  ({r['slice']}; "
+                      f"{r['rows_identical']}/{r['rows_compared']} rows{'; ' + r['table'] if len(rows) > 1 else ''}"
+                      f"{'; ' + r['detail'] if r['detail'] else ''}; {r['wall_s']:.0f} s)", flush=True)
+    if not args.quick:
+        for name in NOT_RE_RUN:
+            if os.path.exists(os.path.join(ROOT, name)):
+                report.append(dict(result=name, tool="", slice="", table="", rows_compared=0, rows_identical=0,
+                                   outcome="not re-run", detail="timings", wall_s=0.0))
+    if args.out:
+        import pandas as pd
+
+        from auvjax import io
+
+        io.write_csv(pd.DataFrame(report, columns=REPORT_COLUMNS), args.out)
+    bad = [r for r in report if r["outcome"] in ("differs", "failed")]
+    print(f"{len(report) - len(bad)} of {len(report)} reproduced or not re-run; {len(bad)} not reproduced")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
