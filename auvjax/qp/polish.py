@@ -197,16 +197,8 @@ def range_space(qp: QP, ops: Operators, pt: Point, mu, kb: int, kr: int, acc: Ac
     bB = eB * jnp.where(act.box_lo[iB], lb[iB], ub[iB])
     bR = eR * jnp.where(act.row_lo[iR], jnp.where(jnp.isfinite(l[iR]), l[iR], 0.0),
                         jnp.where(jnp.isfinite(u[iR]), u[iR], 0.0))
-    S_BB = hinv[iB][:, iB] * (eB[:, None] * eB[None, :])
-    S_BR = HCt[iB] * eB[:, None]
-    S = jnp.concatenate([jnp.concatenate([S_BB, S_BR], axis=1),
-                         jnp.concatenate([S_BR.T, CR @ HCt], axis=1)])
-    e_k = jnp.concatenate([eB, eR])
-    S = S + jnp.diag(1.0 - e_k)  # unused slots: lambda = 0
+    Sinv = _schur_inv(hinv, HCt, CR, iB, eB, eR)
     rhs = -jnp.concatenate([bB + eB * Hf[iB], bR + CR @ Hf])
-    delta = 1e-12 if dtype == jnp.float64 else 1e-6  # dependent active rows (a velocity row = a box row)
-    k = kb + kr
-    Sinv = inv(S + delta * jnp.trace(S) / k * jnp.eye(k, dtype=dtype))
 
     def apply_At(lam):  # A' lam, (n,)
         return jnp.zeros(n, dtype).at[iB].add(lam[:kb] * eB) + CR.T @ lam[kb:]
@@ -229,6 +221,21 @@ def range_space(qp: QP, ops: Operators, pt: Point, mu, kb: int, kr: int, acc: Ac
     fits = (jnp.sum(box) <= kb) & (jnp.sum(row) <= kr)
     ok = accept(qp, ops, x_p, y_b, y_c, act, pt, mu, acc) & fits & jnp.all(jnp.isfinite(lam))
     return Polished(x_p, y_b, y_c, ok), fits
+
+
+def _schur_inv(hinv, HCt, CR, iB, eB, eR):
+    """(A H^-1 A')^-1 of the active rows A (kb box entries, kr general rows), unused slots set to the identity
+    and a small ridge for dependent active rows (a velocity row equal to a box row)."""
+    dtype = eB.dtype
+    S_BB = hinv[iB][:, iB] * (eB[:, None] * eB[None, :])
+    S_BR = HCt[iB] * eB[:, None]
+    S = jnp.concatenate([jnp.concatenate([S_BB, S_BR], axis=1),
+                         jnp.concatenate([S_BR.T, CR @ HCt], axis=1)])
+    e_k = jnp.concatenate([eB, eR])
+    S = S + jnp.diag(1.0 - e_k)  # unused slots: lambda = 0
+    delta = 1e-12 if dtype == jnp.float64 else 1e-6
+    k = e_k.shape[0]
+    return inv(S + delta * jnp.trace(S) / k * jnp.eye(k, dtype=dtype))
 
 
 def dense(qp: QP, ops: Operators, pt: Point, mu, k: int, acc: Accuracy) -> Polished:
