@@ -8,8 +8,9 @@ with `--config` pointing at that file, so with the options it was made with, nar
     robustness    --seeds seeds of one point (dob or the first   per_seed.csv, by controller, group,
                   controller, the first group, the largest       error, seed
                   error up to 0.3)
-    estimation    --seeds seeds of one point (the first          per_seed.csv, by vehicle, controller,
-                  vehicle and controller, a sensed level)        actuators, sensing, seed
+    estimation    --seeds seeds of one vehicle and controller     per_seed.csv, by vehicle, controller,
+                  (the first), at a sensed level (and perfect,    actuators, sensing, seed
+                  where the run had it)
     sensitivity   oat: one coefficient (X_dvx), all its seeds    oat.csv, by parameter, scale
                   grad: one coefficient (X_dvx)                  gradients.csv, by parameter
                   sobol: the first 2 (D + 1) sample rows          sobol_sample.csv, row by row
@@ -18,7 +19,7 @@ with `--config` pointing at that file, so with the options it was made with, nar
 
 Each compared row must be byte for byte the committed row (the header too). A result is
 "reproduced" when every row of its slice is, "differs" when one is not (the report names the first
-column that differs and the largest relative difference), "failed" when the script did not finish.
+column that differs and the largest relative difference over the differing rows), "failed" when the script did not finish.
 Benchmarks and solver anchors are timings and are not re-run. --quick runs the cheap slices (the
 margin table and the main job's first seeds); it is part of the test suite. Exit 0 only when every
 result run is reproduced.
@@ -116,6 +117,8 @@ def slices(seeds: int) -> list[Slice]:
         elif tool == "estimation":
             levels = [x.strip() for x in str(opts["sensing"]).split(",")]
             level = next((x for x in levels if x != "perfect"), levels[0])
+            if "perfect" in levels and level != "perfect":  # its empty filter columns make the table's floats
+                level = f"perfect,{level}"
             point = ("--vehicles", _first(opts["vehicles"]), "--controllers", _first(opts["controllers"]),
                      "--sensing", level)
             out.append(Slice(folder, tool, f"{_first(opts['vehicles'])}, {_first(opts['controllers'])}, {level}, "
@@ -171,18 +174,18 @@ def _rows(path: str, keys: tuple[str, ...]):
     return header, rows
 
 
-def _difference(header: str, a: str, b: str) -> str:
-    """The first column where two rows differ, and the relative difference there when both are numbers."""
-    names = next(csv.reader([header]))
+def _differences(names: list[str], a: str, b: str) -> list[tuple[str, str, str, float]]:
+    """(column, committed, new, relative difference; nan where not both numbers) where two rows differ."""
+    out = []
     for n, x, y in zip(names, next(csv.reader([a])), next(csv.reader([b]))):
         if x != y:
             try:
                 fx, fy = float(x), float(y)
-                rel = abs(fx - fy) / max(abs(fx), abs(fy), 1e-300)
-                return f"{n}: {x} against {y} (relative {rel:.1e})"
+                rel = 0.0 if fx == fy else abs(fx - fy) / max(abs(fx), abs(fy), 1e-300)
             except ValueError:
-                return f"{n}: {x!r} against {y!r}"
-    return "rows differ"
+                rel = float("nan")
+            out.append((n, x, y, rel))
+    return out
 
 
 def compare(committed: str, written: str, keys: tuple[str, ...]) -> tuple[int, int, str]:
@@ -193,13 +196,27 @@ def compare(committed: str, written: str, keys: tuple[str, ...]) -> tuple[int, i
         return 0, 0, "header differs"
     if not new:
         return 0, 0, "the slice wrote no rows"
-    same, detail = 0, ""
+    names = next(csv.reader([h0]))
+    same, first, missing, worst = 0, None, 0, 0.0
     for k, line in new.items():
         if ref.get(k) == line:
             same += 1
-        elif not detail:
-            detail = f"row {k}: " + (_difference(h0, ref[k], line) if k in ref else "not in the committed table")
-    return len(new), same, detail
+        elif k not in ref:
+            missing += 1
+        else:
+            d = _differences(names, ref[k], line)
+            first = first or (k, d[0])
+            worst = max([worst] + [r for *_, r in d if r == r])
+    if same == len(new):
+        return len(new), same, ""
+    parts = []
+    if first:
+        k, (col, x, y, rel) = first
+        parts.append(f"first at row {k}: {col} {x} against {y}" + (f" (relative {rel:.1e})" if rel == rel else ""))
+        parts.append(f"largest relative difference {worst:.1e}")
+    if missing:
+        parts.append(f"{missing} rows not in the committed table")
+    return len(new), same, "; ".join(parts)
 
 
 def run_slice(s: Slice, work: str) -> dict:

@@ -37,9 +37,12 @@ def test_compare_counts_identical_rows_and_names_the_first_difference(tmp_path):
     _csv(b, [[2, 0.125, True], [1, 0.2500001, False]])  # a slice: fewer rows, any order
     n, same, detail = vr.compare(str(a), str(b), ("seed",))
     assert (n, same) == (2, 1)
-    assert detail.startswith("row ('1',): cte_mean_m: 0.25 against 0.2500001 (relative 4.0e-07)")
-    _csv(b, [[3, 0.1, False]])
-    assert vr.compare(str(a), str(b), ("seed",)) == (1, 0, "row ('3',): not in the committed table")
+    assert detail == ("first at row ('1',): cte_mean_m 0.25 against 0.2500001 (relative 4.0e-07); "
+                      "largest relative difference 4.0e-07")
+    _csv(b, [[1, 0.5, True], [3, 0.1, False]])
+    assert vr.compare(str(a), str(b), ("seed",)) == (
+        2, 0, "first at row ('1',): cte_mean_m 0.25 against 0.5 (relative 5.0e-01); largest relative difference "
+              "5.0e-01; 1 rows not in the committed table")
     pd.DataFrame([[0, 0.5]], columns=["seed", "cte_mean"]).to_csv(b, index=False)
     assert vr.compare(str(a), str(b), ("seed",)) == (0, 0, "header differs")
 
