@@ -171,7 +171,7 @@ def top_speed_mpc(act: Actuators, p, mpc_cfg):
     return dataclasses.replace(mpc_cfg, X_max=tuple(X_max), X_min=tuple(X_min))
 
 
-def period(act: Actuators, plant_p, T: float, substeps: int, wrench, observe, s, v, z, st: State, d, t0,
+def period(act: Actuators, plant_p, T: float, substeps: int, wrench, observe, *, s, v, z, st: State, d, t0,
            sense=None, e=None):
     """One sampling period of control samples.
 

@@ -73,7 +73,7 @@ def _violations(l, u, lb, ub, x, Cx):
     return np.maximum(np.max(np.concatenate(parts, axis=1), axis=1, initial=0.0), 0.0)
 
 
-def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_iter=1000, slack_eps=1e-9):
+def reference(H, f, C, l, u, lb, ub, penalty=np.inf, *, x0=None, eps=1e-12, max_iter=1000, slack_eps=1e-9):
     """Solve with ProxSuite dense; returns (x, status name, iterations). ``slack_eps``: the tightest
     eps_abs used on the exact-penalty problem (finite ``penalty``)."""
     H, f, C = (np.asarray(a, dtype=np.float64) for a in (H, f, C))
@@ -90,17 +90,17 @@ def reference(H, f, C, l, u, lb, ub, penalty=np.inf, x0=None, eps=1e-12, max_ite
         x_init = None if x0 is None else np.concatenate([x0, np.maximum(
             np.maximum(_fin(l) - C @ x0, C @ x0 - _fin(u)), 0.0)])
         # the slack problem is badly scaled (penalty 1e5 against H ~ 1): a looser target
-        x, status, iters = solve_dense(Hx, fx, Cx, lo, hi, x_init, max(eps, slack_eps), max_iter)
+        x, status, iters = solve_dense(Hx, fx, Cx, lo, hi, x_init, eps=max(eps, slack_eps), max_iter=max_iter)
         return x[:n], status, iters
     Cfull, lo, hi = (a[0] for a in with_box(C[None], *(np.asarray(a, dtype=np.float64)[None] for a in (l, u, lb, ub))))
     if x0 is None:
-        return solve_dense(H, f, Cfull, lo, hi, None, eps, max_iter)
+        return solve_dense(H, f, Cfull, lo, hi, None, eps=eps, max_iter=max_iter)
     x0 = np.asarray(x0, dtype=np.float64)
     z0 = active_duals(*(np.asarray(a, dtype=np.float64)[None] for a in (H, f, C, l, u, lb, ub, x0)))[0]
-    return solve_dense(H, f, Cfull, lo, hi, x0, eps, max_iter, z0=z0, scale=False)
+    return solve_dense(H, f, Cfull, lo, hi, x0, eps=eps, max_iter=max_iter, z0=z0, scale=False)
 
 
-def penalty_reference(H, f, C, l, u, lb, ub, penalty, x0=None, eps=1e-12, max_iter=1000):
+def penalty_reference(H, f, C, l, u, lb, ub, penalty, *, x0=None, eps=1e-12, max_iter=1000):
     """The exact-penalty problem's ProxSuite solution, as ``reference``, made sure of: its slack
     problem is flat and badly scaled, and at eps_abs 1e-9, warm-started at a point x0 or cold,
     ProxSuite can stop at a worse point (up to 7.8e-3 away, objective 2e-5 higher, docs/solver.md).
@@ -108,16 +108,17 @@ def penalty_reference(H, f, C, l, u, lb, ub, penalty, x0=None, eps=1e-12, max_it
     or more than ``RELAXED_AGREE`` from x0 (always, without x0), the problem is solved again cold at
     eps_abs 1e-11, and that solution is the reference where ProxSuite reports it solved. Returns
     (x, status name, iterations of both solves)."""
-    x, status, iters = reference(H, f, C, l, u, lb, ub, penalty, x0, eps, max_iter)
+    x, status, iters = reference(H, f, C, l, u, lb, ub, penalty, x0=x0, eps=eps, max_iter=max_iter)
     if status != "PROXQP_SOLVED" or x0 is None or np.max(np.abs(x - x0)) > RELAXED_AGREE:
-        x_t, st_t, it_t = reference(H, f, C, l, u, lb, ub, penalty, None, RELAXED_EPS, RELAXED_MAX_ITER, RELAXED_EPS)
+        x_t, st_t, it_t = reference(H, f, C, l, u, lb, ub, penalty, eps=RELAXED_EPS, max_iter=RELAXED_MAX_ITER,
+                                    slack_eps=RELAXED_EPS)
         iters += it_t
         if st_t == "PROXQP_SOLVED":
             x, status = x_t, st_t
     return x, status, iters
 
 
-def active_duals(H, f, C, l, u, lb, ub, x, tol=1e-9):
+def active_duals(H, f, C, l, u, lb, ub, x, *, tol=1e-9):
     """Multipliers (B, m + n) of the rows [C; I] (ProxSuite's sign: >= 0 at an upper bound, <= 0
     at a lower one) that x (B, n) meets within tol * max(1, |bound|), zero elsewhere; batched.
 
@@ -127,10 +128,10 @@ def active_duals(H, f, C, l, u, lb, ub, x, tol=1e-9):
     small least-squares problem, for the QPs that have such rows), and z_b = -(g + C'z_c) on the
     bound components. Then each multiplier is clipped to the sign its side allows.
     """
-    return _duals(C, l, u, lb, ub, x, _mv(H, x) + f, _mv(C, x), tol)
+    return _duals(C, l, u, lb, ub, x, _mv(H, x) + f, _mv(C, x), tol=tol)
 
 
-def _duals(C, l, u, lb, ub, x, g, Cx, tol=1e-9):
+def _duals(C, l, u, lb, ub, x, g, Cx, *, tol=1e-9):
     """``active_duals`` given the gradient g = Hx + f and Cx."""
 
     def sides(r, lo, hi):
@@ -177,7 +178,7 @@ def _new_qp(n, m, eps, max_iter, warm):
     return qp
 
 
-def solve_dense(H, f, C, lo, hi, x0, eps, max_iter, z0=None, scale=True, qp=None, fresh=True):
+def solve_dense(H, f, C, lo, hi, x0, *, eps, max_iter, z0=None, scale=True, qp=None, fresh=True):
     """One ProxSuite solve. ``qp``: an object from ``_new_qp`` of the same sizes to reuse (unscaled
     warm solves): ``fresh`` inits it, otherwise ``update`` replaces all its data. A certificate costs
     less that way than with a new object and ``init``, with the same solutions (docs/performance.md)."""
@@ -195,7 +196,7 @@ def solve_dense(H, f, C, lo, hi, x0, eps, max_iter, z0=None, scale=True, qp=None
     return np.array(r.x), str(r.info.status).split(".")[-1], int(r.info.iter)
 
 
-def check(H, f, C, l, u, lb, ub, x_jax, relaxed=False, penalty=np.inf, eps=1e-12) -> CheckResult:
+def check(H, f, C, l, u, lb, ub, x_jax, *, relaxed=False, penalty=np.inf, eps=1e-12) -> CheckResult:
     """Compare one JAX solution with ProxSuite's solution of exactly the same QP."""
     qp = [np.asarray(a, dtype=np.float64)[None] for a in (H, f, C, l, u, lb, ub)]
     r = _check_batch(qp, np.asarray(x_jax, dtype=np.float64)[None], np.array([bool(relaxed)]), penalty, eps)
@@ -268,7 +269,8 @@ def _certify(qps, x, relaxed, eps, out: _Refs) -> None:
         for j, k in enumerate(hard):
             rows[:m] = C[k]
             out.x[k], out.status[k], out.iters[k] = solve_dense(
-                H[k], f[k], rows, bl[k], bu[k], x[k], eps, 1000, z0=z0[k], scale=False, qp=qp, fresh=j == 0)
+                H[k], f[k], rows, bl[k], bu[k], x[k], eps=eps, max_iter=1000, z0=z0[k], scale=False, qp=qp,
+                fresh=j == 0)
     moved = np.flatnonzero(np.any(out.x != x, axis=1))  # a certificate leaves x as it is: its products hold
     Hr, Cr = Hx.copy(), Cx.copy()
     Hr[moved], Cr[moved] = _mv(H[moved], out.x[moved]), _mv(C[moved], out.x[moved])
@@ -285,11 +287,11 @@ def _redo(qps, x, relaxed, penalty, eps, out: _Refs) -> None:
     for i in redo:
         d = [a[i] for a in qps]
         if relaxed[i]:  # the exact-penalty problem with explicit slacks (rare)
-            out.x[i], out.status[i], out.iters[i] = penalty_reference(*d, penalty, x[i], eps)
+            out.x[i], out.status[i], out.iters[i] = penalty_reference(*d, penalty, x0=x[i], eps=eps)
         if out.status[i] != "PROXQP_SOLVED":
             # ProxSuite 0.8 sometimes reports PRIMAL_INFEASIBLE from a warm start of a feasible
             # QP; a cold, scaled solve settles it.
-            x_i, out.status[i], it2 = reference(*d, penalty if relaxed[i] else np.inf, None, eps)
+            x_i, out.status[i], it2 = reference(*d, penalty if relaxed[i] else np.inf, eps=eps)
             out.x[i], out.iters[i] = x_i, out.iters[i] + it2
     if redo.size:
         H, f, C, l, u, lb, ub = (a[redo] for a in qps)

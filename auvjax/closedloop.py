@@ -249,7 +249,7 @@ class Paper:
     def tau0(self, nominal_p, s, v, v_prev, u, dhat):
         return inversion.tau(nominal_p, s, v, u / self.T)  # eq. (52)
 
-    def advance(self, plant_p, nominal_p, s, v, v_prev, u, dhat, d, tau0):
+    def advance(self, plant_p, nominal_p, s, v, v_prev, u, dhat, d, *, tau0):
         vdot = u / self.T  # eq. (51)
         if self.hold:  # tau0, the sampling instant's eq. (52), held over the period
             s1, v1 = plants.dynamic_step(plant_p, s, v, lambda s_, v_: tau0, d, self.T, self.substeps)
@@ -296,7 +296,7 @@ class InnerLoop:
     def tau0(self, nominal_p, s, v, v_prev, u, dhat):
         return self.tau_at(nominal_p, v_prev, u)(jnp.zeros((), s.dtype), s, v)
 
-    def advance(self, plant_p, nominal_p, s, v, v_prev, u, dhat, d, tau0):
+    def advance(self, plant_p, nominal_p, s, v, v_prev, u, dhat, d, *, tau0):
         s1, v1 = plants.dynamic_step(plant_p, s, v, self.tau_at(nominal_p, v_prev, u), d, self.T, self.substeps,
                                      timed=True)
         return s1, v1, dhat
@@ -326,10 +326,11 @@ class Observed(InnerLoop):
         z = observer.z_of(nominal_p, self.L, v, dhat)
         return self.tau_at(nominal_p, v_prev, u)(jnp.zeros((), s.dtype), s, v, z)
 
-    def advance(self, plant_p, nominal_p, s, v, v_prev, u, dhat, d, tau0):
+    def advance(self, plant_p, nominal_p, s, v, v_prev, u, dhat, d, *, tau0):
         s1, v1, z1 = plants.dynamic_step_observed(
             plant_p, s, v, observer.z_of(nominal_p, self.L, v, dhat), self.tau_at(nominal_p, v_prev, u),
-            lambda s_, v_, z_, tau_: observer.rate(nominal_p, self.L, s_, v_, z_, tau_), d, self.T, self.substeps)
+            lambda s_, v_, z_, tau_: observer.rate(nominal_p, self.L, s_, v_, z_, tau_), d, self.T,
+            substeps=self.substeps)
         return s1, v1, observer.estimate(nominal_p, self.L, v1, z1)
 
     def wrench(self, nominal_p, s, v, v_prev, u, t, z):
@@ -397,14 +398,14 @@ def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
     act_next, act_out, sense_next, est_out = None, None, None, None
     if cfg.sensed:  # sensors and filter in the loop, at the control rate (``sensing``)
         s_next, v_next, dhat_next, act_next, act_out, sense_next, est_out = _advance_sensed(
-            cfg, ctrl, plant_p, nominal_p, key, carry, k, v_prev, u, tau, d, t, box)
+            cfg, ctrl, plant_p, nominal_p, key, carry, k, v_prev, u=u, tau0=tau, d=d, t=t, box=box)
     elif cfg.plant == "kinematic":  # line 10
         s_next, v_next, dhat_next = plants.kinematic_step(s, v_cmd, d, c.T, cfg.substeps), v_cmd, carry.dhat
     elif act is None:
-        s_next, v_next, dhat_next = ctrl.advance(plant_p, nominal_p, s, v, v_prev, u, carry.dhat, d, tau)
+        s_next, v_next, dhat_next = ctrl.advance(plant_p, nominal_p, s, v, v_prev, u, carry.dhat, d, tau0=tau)
     else:  # controller -> allocation -> thrusters -> plant at the control rate
         s_next, v_next, dhat_next, act_next, act_out = _advance_thrusters(cfg, ctrl, plant_p, nominal_p, carry, v_prev,
-                                                                          u, tau, d, t, box)
+                                                                          u, tau, d=d, t=t, box=box)
     out = Trace(
         t=t, s=carry.s, v=carry.v, pd=pd, cte=metrics.cross_track_error(carry.s[:3], pd), u=u, v_cmd=v_cmd,
         tau=tau, d=d, qp_x=sol.x, qp_prim_res=sol.prim_res, qp_dual_res=sol.dual_res,
@@ -414,7 +415,7 @@ def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
     return Carry(s_next, v_next, qp.Warm(sol.x, sol.y_box, sol.y_c), v_cmd, dhat_next, act_next, sense_next), out
 
 
-def _advance_thrusters(cfg: SimConfig, ctrl, plant_p, nominal_p, carry: Carry, v_prev, u, tau0, d, t, box):
+def _advance_thrusters(cfg: SimConfig, ctrl, plant_p, nominal_p, carry: Carry, v_prev, u, tau0, *, d, t, box):
     """One period with the thrusters in the loop (``actuators.period``); returns the next (s, v, dhat), the
     thrusters' state and the step's ``ActTrace``."""
     act, c = cfg.actuators, cfg.mpc
@@ -427,15 +428,15 @@ def _advance_thrusters(cfg: SimConfig, ctrl, plant_p, nominal_p, carry: Carry, v
         return ctrl.observe(nominal_p, s_, v_, z_, tau_m, h)
 
     z = ctrl.z0(nominal_p, carry.v, carry.dhat)
-    s1, v1, z1, st1, per = actuators.period(act, plant_p, c.T, cfg.substeps, wrench, observe, carry.s, carry.v, z,
-                                            carry.act, d, t)
+    s1, v1, z1, st1, per = actuators.period(act, plant_p, c.T, cfg.substeps, wrench, observe, s=carry.s, v=carry.v,
+                                            z=z, st=carry.act, d=d, t0=t)
     umax = jnp.asarray(c.u_max, carry.s.dtype)
     lo, hi = box if box is not None else (-umax, umax)
     rec = ActTrace(lo, hi, per, carry.act.fault.index, carry.act.fault.t)
     return s1, v1, ctrl.dhat_of(nominal_p, v1, z1), st1, rec
 
 
-def _advance_sensed(cfg: SimConfig, ctrl, plant_p, nominal_p, key, carry: Carry, k, v_prev, u, tau0, d, t, box):
+def _advance_sensed(cfg: SimConfig, ctrl, plant_p, nominal_p, key, carry: Carry, k, v_prev, *, u, tau0, d, t, box):
     """One period with the sensors and the filter in the loop (``sensing``), ideal actuators or thrusters:
     returns the next (s, v, dhat), the thrusters' state and ``ActTrace`` (None when ideal), the sensing state
     and the step's ``sensing.Record``."""
@@ -454,11 +455,12 @@ def _advance_sensed(cfg: SimConfig, ctrl, plant_p, nominal_p, key, carry: Carry,
     z = ctrl.z0(nominal_p, carry.sense.est.v, carry.dhat)
     st1, rec = None, None
     if cfg.actuators is None:
-        s1, v1, z1, e1, (_, drops) = sensing.period(plant_p, c.T, cfg.substeps, n_s, wrench, observe, carry.s,
-                                                    carry.v, z, sense, carry.sense, d)
+        s1, v1, z1, e1, (_, drops) = sensing.period(plant_p, c.T, cfg.substeps, n_s, wrench, observe, s=carry.s,
+                                                    v=carry.v, z=z, sense=sense, e=carry.sense, d=d)
     else:
         s1, v1, z1, st1, per, e1, drops = actuators.period(cfg.actuators, plant_p, c.T, cfg.substeps, wrench, observe,
-                                                           carry.s, carry.v, z, carry.act, d, t, sense, carry.sense)
+                                                           s=carry.s, v=carry.v, z=z, st=carry.act, d=d, t0=t,
+                                                           sense=sense, e=carry.sense)
         umax = jnp.asarray(c.u_max, carry.s.dtype)
         lo, hi = box if box is not None else (-umax, umax)
         rec = ActTrace(lo, hi, per, carry.act.fault.index, carry.act.fault.t)

@@ -429,7 +429,7 @@ def study_batch_size(n_seeds: int, batch_size: int, vector_width: int, n_devices
 
 
 def run_study(cfg: MCConfig, dist: DisturbanceParams, base_key, seed_start: int, n_seeds: int, batch_size: int,
-              n_check: int, store, saved=(), k_paths: int = 3, process_id: int = 0, num_processes: int = 1,
+              n_check: int, store, *, saved=(), k_paths: int = 3, process_id: int = 0, num_processes: int = 1,
               progress=None) -> Study:
     """Seeds ``seed_start`` .. ``seed_start + n_seeds - 1`` through ``run_batch_sharded`` in batches,
     each loaded from ``store`` (keys in ``saved``) or computed, the QPs of its first ``n_check`` seeds

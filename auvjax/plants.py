@@ -72,7 +72,7 @@ def dynamic_step(p, s, v, tau_fn, d, T, substeps: int, timed: bool = False):
     return x[:6], x[6:]
 
 
-def dynamic_step_observed(p, s, v, z, tau_fn, z_rate, d, T, substeps: int):
+def dynamic_step_observed(p, s, v, z, tau_fn, z_rate, d, T, *, substeps: int):
     """``dynamic_step`` (timed) with the controller's observer state z integrated alongside the plant:
     tau = ``tau_fn(t, s, v, z)`` at each RK4 stage, z' = ``z_rate(s, v, z, tau)``. Returns (s, v, z)."""
 

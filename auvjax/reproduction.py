@@ -152,7 +152,7 @@ WINDOWS = {"t>5": True, "t>=5": False}  # the windows compared: metrics.stats(st
 
 
 def run_tables(readings, plants, seed: int = 0, steps=None, controller: str = "paper", vehicle: str = "falcon",
-               check: bool = True, on_traces=None, progress=None):
+               check: bool = True, *, on_traces=None, progress=None):
     """Tables 2-3: every trajectory x disturbance x plant under each reading of the bounds.
 
     Args:

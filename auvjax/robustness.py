@@ -101,7 +101,7 @@ class Margin(NamedTuple):
     n_runs: int  # closed-loop runs (error 0 once per controller)
 
 
-def run_margin(configs: dict, groups, errors, dist, base_key, n_seeds: int, batch_size: int, n_check: int,
+def run_margin(configs: dict, groups, errors, dist, base_key, n_seeds: int, batch_size: int, n_check: int, *,
                tol: float, store, saved=(), progress=None, held=()) -> Margin:
     """Every (controller, group, error) point of the margin study through the Monte Carlo engine.
 

@@ -109,7 +109,7 @@ class Tick:
         return State(est, sens), drops
 
 
-def period(plant_p, T: float, substeps: int, n_s: int, wrench, observe, s, v, z, sense: Tick, e: State, d):
+def period(plant_p, T: float, substeps: int, n_s: int, wrench, observe, *, s, v, z, sense: Tick, e: State, d):
     """One sampling period of ``n_s`` control samples with the exact wrench (ideal actuators).
 
     Args:

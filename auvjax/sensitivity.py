@@ -547,7 +547,7 @@ def batch_for(runs: int, batch_size: int, vector_width: int) -> int:
 
 
 def run_oat(cfg: montecarlo.MCConfig, dist, base_key, seeds, params, half_range: float, points: int,
-            batch_size: int = 0, timer: Timer | None = None) -> Design:
+            batch_size: int = 0, *, timer: Timer | None = None) -> Design:
     """One parameter at a time: every grid scale x every seed.
 
     Args:
@@ -577,7 +577,7 @@ def run_oat(cfg: montecarlo.MCConfig, dist, base_key, seeds, params, half_range:
 
 
 def run_sobol(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, bound: float, n_base: int,
-              sample_seed: int = 0, resamples: int = 1000, batch_size: int = 0,
+              sample_seed: int = 0, *, resamples: int = 1000, batch_size: int = 0,
               timer: Timer | None = None) -> Design:
     """First-order and total Sobol indices of log J and of the lost fraction (SALib, Saltelli sampling).
 
@@ -617,7 +617,7 @@ def run_sobol(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, bound: flo
 
 
 def run_grad(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, fd_step: float, fd_step_coarse: float = 0.0,
-             batch_size: int = 0, timer: Timer | None = None) -> Design:
+             batch_size: int = 0, *, timer: Timer | None = None) -> Design:
     """dJ/d(scale) at Table 1 by ``jax.jacfwd`` through the closed loop (``grad_ad``), against central
     differences (``grad_fd``) at ``fd_step`` and, when positive, a coarse ``fd_step_coarse``.
 

@@ -454,7 +454,8 @@ def check_rates(n_seeds, steps, qp_iters, repeats):
 
     def per_qp_object():  # a new dense object, init and solve per QP (ProxSuite's part alone)
         for i in hard:
-            check.solve_dense(qps[0][i], qps[1][i], C_full[i], lo[i], hi[i], x[i], 1e-12, 1000, z0=z0[i], scale=False)
+            check.solve_dense(qps[0][i], qps[1][i], C_full[i], lo[i], hi[i], x[i], eps=1e-12, max_iter=1000, z0=z0[i],
+                              scale=False)
 
     ways = {"new ProxSuite object per QP": per_qp_object,
             "check_many": lambda: check.check_many(qps, x, relaxed, sim.qp.penalty),

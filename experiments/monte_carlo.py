@@ -135,7 +135,7 @@ def main(argv=None):
                desc="seeds", smoothing=0.1)
     t0 = time.time()
     st = montecarlo.run_study(cfg, dist, key, args.seed_start, args.seeds, args.batch_size, n_check, store,
-                              store.completed() if out_state.resume else (), process_id=args.process_id,
+                              saved=store.completed() if out_state.resume else (), process_id=args.process_id,
                               num_processes=args.num_processes, progress=bar.update)
     bar.close()
     if not lead:

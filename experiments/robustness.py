@@ -266,8 +266,8 @@ def main(argv=None):
                smoothing=0.05)
     t0 = time.time()
     m = robustness.run_margin(configs, groups, errors, disturbances.parse(args.disturbance),
-                              jax.random.key(args.base_seed), args.seeds, args.batch_size, n_check, tol, store,
-                              store.completed() if out_state.resume else (), progress=bar.update,
+                              jax.random.key(args.base_seed), args.seeds, args.batch_size, n_check, tol=tol,
+                              store=store, saved=store.completed() if out_state.resume else (), progress=bar.update,
                               held=args.held_error)
     bar.close()
     config = run_record(args, options, commit, vehicle, m, time.time() - t0, groups, tol)

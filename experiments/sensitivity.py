@@ -183,15 +183,15 @@ def main(argv=None):
     timer = sens.Timer(bar)
     t0 = time.time()
     if args.cmd == "oat":
-        d = sens.run_oat(cfg, dist, key, seeds, prm, args.range, args.points, args.batch_size, timer)
+        d = sens.run_oat(cfg, dist, key, seeds, prm, args.range, args.points, args.batch_size, timer=timer)
     elif args.cmd == "sobol":
-        d = sens.run_sobol(cfg, dist, key, seeds, names, args.bound, args.n_base, args.sample_seed, args.resamples,
-                           args.batch_size, timer)
+        d = sens.run_sobol(cfg, dist, key, seeds, names, args.bound, args.n_base, args.sample_seed,
+                           resamples=args.resamples, batch_size=args.batch_size, timer=timer)
     else:
         if not args.quiet:
             print(f"jax.jacfwd through the closed loop: {len(names)} tangents x {args.seeds} seeds ...",
                   file=sys.stderr)
-        d = sens.run_grad(cfg, dist, key, seeds, names, args.fd_step, args.fd_step_coarse, args.batch_size, timer)
+        d = sens.run_grad(cfg, dist, key, seeds, names, args.fd_step, args.fd_step_coarse, args.batch_size, timer=timer)
     bar.close()
     wall = time.time() - t0
     print(d.text)

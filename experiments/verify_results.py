@@ -19,7 +19,8 @@ with `--config` pointing at that file, so with the options it was made with, nar
 
 Each compared row must be byte for byte the committed row (the header too). A result is
 "reproduced" when every row of its slice is, "differs" when one is not (the report names the first
-column that differs and the largest relative difference over the differing rows), "failed" when the script did not finish.
+column that differs and the largest relative difference over the differing rows), "failed" when the
+script did not finish.
 Benchmarks and solver anchors are timings and are not re-run. --quick runs the cheap slices (the
 margin table and the main job's first seeds); it is part of the test suite. Exit 0 only when every
 result run is reproduced.
@@ -258,7 +259,8 @@ def main(argv=None):
         cli.int_range("--seeds", args.seeds, 1, 64)
         if args.out is not None:
             cli.writable_folder(os.path.dirname(os.path.abspath(args.out)), "--out")
-    todo = [s for s in slices(args.seeds) if (s.quick or not args.quick) and (args.only is None or args.only in s.result)]
+    todo = [s for s in slices(args.seeds)
+            if (s.quick or not args.quick) and (args.only is None or args.only in s.result)]
     if not todo:
         parser.error("no committed result matches" + (f" --only {args.only!r}" if args.only else ""))
     if args.list:

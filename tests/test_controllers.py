@@ -228,7 +228,7 @@ def test_observer_estimates_and_rejects_a_planted_constant_force():
         # the plant gets ctrl + f; the observer is told only what the controller applied
         s1, v1, z1 = plants.dynamic_step_observed(FALCON, s, v, z, lambda t, s_, v_, z_: ctrl(t, s_, v_, z_) + f,
                                                   lambda s_, v_, z_, tau: observer.rate(FALCON, L, s_, v_, z_, tau - f),
-                                                  jnp.zeros(3), T, sub)
+                                                  jnp.zeros(3), T, substeps=sub)
         return (s1, v1, observer.estimate(FALCON, L, v1, z1)), (v1, observer.estimate(FALCON, L, v1, z1))
 
     run = jax.jit(lambda dob: jax.lax.scan(lambda c, _: period(c, dob), (s0, zero, zero), None, length=20)[1])
@@ -260,7 +260,7 @@ def test_observer_loop_under_vmap_and_grad():
                 FALCON, s, v, z,
                 lambda t, s_, v_, z_: inversion.tau_dob(FALCON, s_, v_, zero, zero, K,
                                                         observer.estimate(FALCON, L, v_, z_)) + f,
-                lambda s_, v_, z_, tau: observer.rate(FALCON, L, s_, v_, z_, tau - f), jnp.zeros(3), T, 10)
+                lambda s_, v_, z_, tau: observer.rate(FALCON, L, s_, v_, z_, tau - f), jnp.zeros(3), T, substeps=10)
             return (s1, v1, observer.estimate(FALCON, L, v1, z1)), None
 
         (_, _, dhat), _ = jax.lax.scan(period, (s0, zero, zero), None, length=4)

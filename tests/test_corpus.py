@@ -188,10 +188,10 @@ def test_check_keeps_a_relaxed_qps_optimum():
     q = corpus.qps(dict(traj=np.full(k.size, corpus.TRAJECTORIES.index("raster")), k=k, s=s, v_prev=v))
     A = [np.asarray(a) for a in q]
     one = [[a[i] for a in A] for i in range(len(MARGIN_RELAXED))]
-    opt = [check.reference(*d, S.penalty, None, 1e-11, 1000, 1e-11) for d in one]
+    opt = [check.reference(*d, S.penalty, eps=1e-11, max_iter=1000, slack_eps=1e-11) for d in one]
     assert all(o[1] == "PROXQP_SOLVED" for o in opt)
     x_opt = np.stack([o[0] for o in opt])
-    warm = np.stack([check.reference(*d, S.penalty, x, 1e-12)[0] for d, x in zip(one, x_opt)])
+    warm = np.stack([check.reference(*d, S.penalty, x0=x, eps=1e-12)[0] for d, x in zip(one, x_opt)])
     assert np.max(np.abs(warm - x_opt)) > 1e-3
     out = check.check_many(q, x_opt, np.ones(len(MARGIN_RELAXED), bool), penalty=S.penalty)
     assert np.all(out["err_inf"] <= 1e-9)

@@ -254,7 +254,8 @@ TC = 0.03
 def _period(fault):
     st = actuators.init(ACT_LAGGED, jax.random.key(0), 0.5, jnp.float64)._replace(fault=fault)
     s1, v1, _, st1, rec = actuators.period(ACT_LAGGED, _cast(BLUE_P), 0.5, 10, lambda t, s, v, z: jnp.asarray(TAU_C),
-                                           lambda s, v, z, tau_m, h: z, S0, V0, jnp.zeros(6), st, jnp.zeros(3), 0.0)
+                                           lambda s, v, z, tau_m, h: z, s=S0, v=V0, z=jnp.zeros(6), st=st,
+                                           d=jnp.zeros(3), t0=0.0)
     return jnp.concatenate([s1, v1]), st1, rec
 
 

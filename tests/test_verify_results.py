@@ -1,11 +1,13 @@
 """experiments/verify_results.py: each committed result re-run from its own config.json; --quick in the suite."""
 
 import importlib
+import subprocess
+
 import pandas as pd
 import pytest
+from auvjax_experiments import verify_results as vr
 
 from auvjax import cli
-from auvjax_experiments import verify_results as vr
 
 
 def _parse(tool, argv):
@@ -71,11 +73,12 @@ def test_bad_input_is_one_line(capsys):
 def test_git_clean_tells_a_modified_tree(tmp_path):
     """config.json's git_clean: True for a checkout at its commit, False once a tracked file changes (an
     untracked file does not count), None outside git."""
-    import subprocess
-
     assert cli.git_clean(str(tmp_path)) is None
-    run = lambda *a: subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *a], cwd=tmp_path,
-                                    check=True, capture_output=True)
+
+    def run(*a):
+        subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *a], cwd=tmp_path, check=True,
+                       capture_output=True)
+
     run("init", "-q")
     (tmp_path / "f.txt").write_text("a")
     run("add", "f.txt")

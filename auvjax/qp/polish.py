@@ -127,7 +127,7 @@ def compact(active, k, dtype):
     return idx, (jnp.arange(k) < jnp.sum(active)).astype(dtype)
 
 
-def accept(qp: QP, ops: Operators, x_p, y_b, y_c, act: ActiveSet, pt: Point, mu, acc: Accuracy):
+def accept(qp: QP, ops: Operators, x_p, y_b, y_c, act: ActiveSet, pt: Point, mu, *, acc: Accuracy):
     """An active-set solution (x_p, y_b, y_c) is the QP's when it is primal and dual feasible."""
     Cx = cx(ops, x_p)
     tp, td = acc.tol * acc.scale_p, acc.tol * acc.scale_d
@@ -219,7 +219,7 @@ def range_space(qp: QP, ops: Operators, pt: Point, mu, kb: int, kr: int, acc: Ac
     y_b = jnp.zeros(n, dtype).at[iB].add(lB)
     y_c = jnp.zeros(m, dtype).at[iR].add(lR) + pt.sat_sign * mu
     fits = (jnp.sum(box) <= kb) & (jnp.sum(row) <= kr)
-    ok = accept(qp, ops, x_p, y_b, y_c, act, pt, mu, acc) & fits & jnp.all(jnp.isfinite(lam))
+    ok = accept(qp, ops, x_p, y_b, y_c, act, pt, mu, acc=acc) & fits & jnp.all(jnp.isfinite(lam))
     return Polished(x_p, y_b, y_c, ok), fits
 
 
@@ -279,5 +279,5 @@ def dense(qp: QP, ops: Operators, pt: Point, mu, k: int, acc: Accuracy) -> Polis
         y_c = y_c.at[idx].add(sol[n:] * e_k)
     g = H @ x_p + f + ctx(ops, y_c)
     y_b = -g * (1.0 - free)
-    ok = accept(qp, ops, x_p, y_b, y_c, act, pt, mu, acc) & (n_active <= k) & jnp.all(jnp.isfinite(sol))
+    ok = accept(qp, ops, x_p, y_b, y_c, act, pt, mu, acc=acc) & (n_active <= k) & jnp.all(jnp.isfinite(sol))
     return Polished(x_p, y_b, y_c, ok)
