@@ -765,11 +765,13 @@ def provenance(commit: str | None = None) -> dict:
 
 def git_clean(folder: str | None = None) -> bool | None:
     """Whether the tracked files of the checkout (holding ``folder``, default this package) equal its HEAD
-    commit; None outside git. A run of a dirty tree is not the commit it records."""
+    commit, outside ``results/`` (the outputs of other runs change nothing a run computes); None outside git.
+    A run of a dirty tree is not the commit it records."""
     import subprocess
 
     try:
-        r = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+        r = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":(top)",
+                            ":(top,exclude)results"], capture_output=True,
                            text=True, timeout=10, cwd=folder or os.path.dirname(os.path.abspath(__file__)))
     except Exception:
         return None

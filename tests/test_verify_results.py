@@ -72,7 +72,7 @@ def test_bad_input_is_one_line(capsys):
 
 def test_git_clean_tells_a_modified_tree(tmp_path):
     """config.json's git_clean: True for a checkout at its commit, False once a tracked file changes (an
-    untracked file does not count), None outside git."""
+    untracked file or another run's output under results/ does not count), None outside git."""
     assert cli.git_clean(str(tmp_path)) is None
 
     def run(*a):
@@ -84,6 +84,11 @@ def test_git_clean_tells_a_modified_tree(tmp_path):
     run("add", "f.txt")
     run("commit", "-q", "-m", "x")
     (tmp_path / "new.txt").write_text("untracked")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "r.csv").write_text("1")
+    run("add", "results/r.csv")
+    run("commit", "-q", "-m", "r")
+    (tmp_path / "results" / "r.csv").write_text("2")  # another run's output
     assert cli.git_clean(str(tmp_path)) is True
     (tmp_path / "f.txt").write_text("b")
     assert cli.git_clean(str(tmp_path)) is False
