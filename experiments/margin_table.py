@@ -45,12 +45,12 @@ def read_run(path: str):
     try:
         with open(files["config.json"]) as fh:
             config = json.load(fh)
-        opts = config["options"]
+        absent = [k for k in ("vehicle", "actuators", "sensors") if k not in config["options"]]
         margin, checks = pd.read_csv(files["margin.csv"]), pd.read_csv(files["qp_check.csv"])
-        for key in ("vehicle", "actuators", "sensors"):
-            opts[key]
-    except (OSError, ValueError, KeyError, pd.errors.ParserError) as e:
+    except (OSError, ValueError, KeyError, TypeError, pd.errors.ParserError) as e:
         raise cli.UsageError(f"RUN {path}: unreadable ({type(e).__name__}: {e})") from None
+    if absent:
+        raise cli.UsageError(f"RUN {path}: unreadable (config.json options lack {', '.join(absent)})")
     if len(checks) and not (checks.tolerance == TOLERANCE).all():
         raise cli.UsageError(f"RUN {path}: QPs checked at tolerance {checks.tolerance.iloc[0]:g}, not {TOLERANCE:g}")
     return config, margin, checks

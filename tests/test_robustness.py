@@ -248,8 +248,13 @@ def test_margin_table_joins_runs_with_their_hardware(tmp_path, capsys):
     assert list(t.n_qps_checked) == [200, 100] * 2 and list(t["n_qps_over_1e-6"]) == [0, 3] * 2
     assert list(t.lost_fraction) == [0.0, 0.25] * 2
     _fake_run(tmp_path / "c", "falcon", "ideal", "perfect")
+    _fake_run(tmp_path / "d", "falcon", "ideal", "perfect", held={"m": 0.02})
+    cfg = json.loads((tmp_path / "d" / "config.json").read_text())
+    del cfg["options"]["sensors"]  # a run of a version without sensors
+    (tmp_path / "d" / "config.json").write_text(json.dumps(cfg))
     for args, needle in (([str(tmp_path / "a"), str(tmp_path / "c")], "different errors"),
-                         ([str(tmp_path / "a"), str(tmp_path / "nowhere")], "no config.json")):
+                         ([str(tmp_path / "a"), str(tmp_path / "nowhere")], "no config.json"),
+                         ([str(tmp_path / "a"), str(tmp_path / "d")], "config.json options lack sensors")):
         bad = tmp_path / "bad.csv"
         with pytest.raises(SystemExit) as e:
             margin_table.main([*args, "--out", str(bad)])

@@ -87,14 +87,12 @@ def init(sp: Scaled, settings: Settings = Settings(), warm: Warm | None = None) 
 def chunk(settings: Settings, warm: bool, budget=None) -> tuple[int, int]:
     """(ADMM iterations per ``update``, the number of updates of ``solve``'s static schedule): the
     polish interval (``polish_every``), or the whole budget when there is no polish."""
-    iters = settings.iters if warm else settings.iters_cold
+    if budget is not None and not settings.early_exit:
+        raise ValueError("a traced budget needs early_exit=True (the fixed schedule is static)")
+    iters = settings.iters if (warm or budget is not None) else settings.iters_cold
     chunk = settings.polish_every if (settings.polish and settings.polish_every) else iters
-    if budget is not None:
-        if not settings.early_exit:
-            raise ValueError("a traced budget needs early_exit=True (the fixed schedule is static)")
-        chunk = settings.polish_every if (settings.polish and settings.polish_every) else settings.iters
-        return chunk, 2  # anything > 1: the while loop of ``run``, bounded by the budget
-    return chunk, -(-iters // chunk)
+    # a traced budget: anything > 1 updates (the while loop of ``run``, bounded by the budget)
+    return chunk, 2 if budget is not None else -(-iters // chunk)
 
 
 def update(sp: Scaled, settings: Settings, state: State, iters: int) -> State:
