@@ -176,6 +176,18 @@ class ArgumentParser(argparse.ArgumentParser):
         return out
 
 
+def script_parser(doc: str, *, defaults: bool = False, help_position: int | None = None, epilog_after: int = 1,
+                  **kwargs) -> ArgumentParser:
+    """The parser of a script whose module docstring is ``doc``: its first paragraph the description, the
+    paragraphs after the first ``epilog_after`` the epilog. ``defaults``: each option's help ends with its
+    default (argparse's ArgumentDefaultsHelpFormatter); otherwise the epilog is shown as written.
+    ``help_position``: the column the options' help starts at. Other keywords go to ``ArgumentParser``."""
+    parts = doc.split("\n\n", epilog_after)
+    base = argparse.ArgumentDefaultsHelpFormatter if defaults else argparse.RawDescriptionHelpFormatter
+    fmt = base if help_position is None else (lambda prog: base(prog, max_help_position=help_position))
+    return ArgumentParser(description=parts[0], epilog=parts[epilog_after], formatter_class=fmt, **kwargs)
+
+
 def _config_path(args) -> str | None:
     """The value of the last --config among the command-line arguments (None when absent)."""
     path = None

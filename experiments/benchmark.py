@@ -90,10 +90,7 @@ def _ints(option, text, lo, hi):
 
 
 def build_parser():
-    f = argparse.ArgumentDefaultsHelpFormatter
-    p = cli.ArgumentParser(prog="benchmark.py", description=__doc__.split("\n\n")[0],
-                           epilog=__doc__.split("\n\n", 1)[1],
-                           formatter_class=lambda prog: f(prog, max_help_position=30))
+    p = cli.script_parser(__doc__, prog="benchmark.py", defaults=True, help_position=30)
     p.add_argument("--quick", action="store_true",
                    help=f"reduced run (minutes): in-process, defaults {QUICK} unless given")
     p.add_argument("--device", default="cpu", help="cpu or gpu (jax's GPU backend; exit 2 if there is none)")

@@ -31,9 +31,7 @@ OUTPUTS = ("consistency.csv", "per_seed.csv", "config.json", "consistency.png")
 
 
 def build_parser():
-    f = argparse.ArgumentDefaultsHelpFormatter
-    p = cli.ArgumentParser(prog="estimation.py", description=__doc__.split("\n\n")[0],
-                           epilog=__doc__.split("\n\n", 1)[1], formatter_class=f)
+    p = cli.script_parser(__doc__, prog="estimation.py", defaults=True)
     cli.add_study_options(p, ("seeds", "base_seed"), seeds=100, seeds_help="seeds per point")
     p.add_argument("--vehicles", default="falcon,bluerov2_heavy", help="comma-separated vehicle files or names")
     p.add_argument("--controllers", default="paper,innerloop,dob",

@@ -14,7 +14,6 @@ Held errors (--held) are part of a run's identity: runs with different held erro
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -27,8 +26,7 @@ TOLERANCE = 1e-6  # the column n_qps_over_1e-6 counts against this; a run checke
 
 
 def build_parser():
-    p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-                           formatter_class=argparse.RawDescriptionHelpFormatter, config=False)
+    p = cli.script_parser(__doc__, config=False)
     p.add_argument("runs", nargs="+", metavar="RUN", help="output folders of experiments/robustness.py")
     p.add_argument("--out", required=True, help="the CSV to write (parent folders are made)")
     return p

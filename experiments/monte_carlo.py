@@ -19,7 +19,6 @@ lost (per_seed.csv: lost, time_to_loss_s) when its cross-track error exceeds --l
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -31,10 +30,7 @@ DEFAULT_PARAM_ERROR = "damping=0.05"
 
 
 def build_parser():
-    f = argparse.ArgumentDefaultsHelpFormatter
-    p = cli.ArgumentParser(prog="monte_carlo.py", description=__doc__.split("\n\n")[0],
-                           epilog=__doc__.split("\n\n", 1)[1],
-                           formatter_class=lambda prog: f(prog, max_help_position=32))
+    p = cli.script_parser(__doc__, prog="monte_carlo.py", defaults=True, help_position=32)
     cli.add_study_options(p, ("seeds",))
     p.add_argument("--seed-start", type=int, default=0, help="first seed index; seed i is the same run in any chunk")
     cli.add_study_options(p, ("base_seed", "trajectory", "disturbance", "plant", "controller", "vehicle",

@@ -16,7 +16,6 @@ that take it directly (``--set feasible``).
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
@@ -29,8 +28,7 @@ JAXOPT_STRIDE = 8
 
 
 def parse_args(argv=None):
-    ap = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = cli.script_parser(__doc__, epilog_after=2)
     ap.add_argument("--solvers", default=",".join(SOLVERS), help=f"comma-separated subset of {', '.join(SOLVERS)}")
     ap.add_argument("--corpus", default=os.path.join(ROOT, "tests", "data", "stress_corpus.npz"),
                     help="corpus file (experiments/stress_corpus.py writes it)")

@@ -21,7 +21,6 @@ figures and the percentiles use it). Writes, in --out:
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -37,8 +36,7 @@ CONFIG = "reproduce_paper_config.json"
 
 def parse_args(argv=None):
     """Options, all checked before any work or file (one line on stderr, exit 2)."""
-    p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-                           derived=("readings",), formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = cli.script_parser(__doc__, derived=("readings",))
     p.add_argument("--seed", type=int, default=0, help="seed of the random disturbance realisation of the tables")
     p.add_argument("--bounds", default=",".join(READINGS),
                    help="comma-separated readings of the velocity bounds: linear (the three linear-velocity "

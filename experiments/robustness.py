@@ -29,7 +29,6 @@ excluded): timing.csv.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -44,10 +43,7 @@ OUTPUTS = ("margin.csv", "per_seed.csv", "qp_check.csv", "config.json", "margin.
 
 
 def build_parser():
-    f = argparse.ArgumentDefaultsHelpFormatter
-    p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-                           derived=("held_error", "mechanism_names"),
-                           formatter_class=lambda prog: f(prog, max_help_position=32))
+    p = cli.script_parser(__doc__, defaults=True, help_position=32, derived=("held_error", "mechanism_names"))
     cli.add_study_options(p, ("seeds", "base_seed"), seeds=100, seeds_help="seeds per (controller, group, error) point")
     p.add_argument("--errors", default=ERRORS, help="comma-separated relative error sizes e (fractions in [0, 1))")
     p.add_argument("--groups", default="all",

@@ -79,8 +79,7 @@ def build_parser():
     def fmt(prog):
         return f(prog, max_help_position=30)
 
-    top = cli.ArgumentParser(config=False, description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-                             formatter_class=argparse.RawDescriptionHelpFormatter)
+    top = cli.script_parser(__doc__, config=False)
     sub = top.add_subparsers(dest="cmd", required=True, metavar="{oat,sobol,grad}", parser_class=cli.ArgumentParser)
     oat = sub.add_parser("oat", formatter_class=fmt, help="one at a time over a grid of scales",
                          description="One parameter at a time: every grid scale x every seed; oat.csv, tornado.")

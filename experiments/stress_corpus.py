@@ -10,7 +10,6 @@ ProxSuite references (``corpus.references``).
 
 from __future__ import annotations
 
-import argparse
 import os
 
 from auvjax import cli
@@ -19,8 +18,7 @@ OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "d
 
 
 def main(argv=None):
-    ap = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = cli.script_parser(__doc__)
     ap.add_argument("--out", default=OUT, help="the .npz to write (default: tests/data/stress_corpus.npz)")
     ap.add_argument("--references-only", action="store_true",
                     help="keep the states of the existing --out file (recorded ones depend on the solver) and "

@@ -25,9 +25,7 @@ OUTPUTS = ("fault_margin.csv", "per_seed.csv", "config.json", "fault_margin.png"
 
 
 def build_parser():
-    f = argparse.ArgumentDefaultsHelpFormatter
-    p = cli.ArgumentParser(prog="thrusters.py", description=__doc__.split("\n\n")[0],
-                           epilog=__doc__.split("\n\n", 1)[1], formatter_class=f)
+    p = cli.script_parser(__doc__, prog="thrusters.py", defaults=True)
     cli.add_study_options(p, ("seeds", "base_seed"), seeds=100, seeds_help="seeds per point")
     p.add_argument("--vehicles", default="bluerov2_heavy,falcon", help="comma-separated vehicle files or names")
     p.add_argument("--controllers", default="paper,dob", help=f"comma-separated, from {', '.join(cli.CONTROLLERS)}")

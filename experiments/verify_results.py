@@ -31,7 +31,6 @@ result run is reproduced.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import glob
@@ -242,8 +241,7 @@ def run_slice(s: Slice, work: str) -> dict:
 
 
 def build_parser():
-    p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-                           formatter_class=argparse.RawDescriptionHelpFormatter, config=False)
+    p = cli.script_parser(__doc__, config=False)
     p.add_argument("--quick", action="store_true", help="only the cheap slices (the margin table, the main job)")
     p.add_argument("--seeds", type=int, default=2, help="seeds per slice of a seeded run; default: %(default)s")
     p.add_argument("--only", default=None, metavar="TEXT", help="only the results whose path contains TEXT")
