@@ -12,7 +12,8 @@ with `--config` pointing at that file, so with the options it was made with, nar
                   (the first), at a sensed level (and perfect,    actuators, sensing, seed
                   where the run had it)
     sensitivity   oat: one coefficient (X_dvx), all its seeds    oat.csv, by parameter, scale
-                  grad: one coefficient (X_dvx)                  gradients.csv, by parameter
+                  grad: one coefficient (X_dvx)                  gradients.csv, by parameter: grad_fd,
+                                                                 grad_fd_coarse
                   sobol: the first 2 (D + 1) sample rows          sobol_sample.csv, row by row
     reproduce     the kinematic plant, the linear reading        table2.csv, table3.csv, table_readings.csv
     margin table  the real-hardware margin.csv from its runs     margin.csv, whole file (no simulation)
@@ -40,6 +41,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import NamedTuple
 
 from auvjax import cli
 
@@ -50,7 +52,18 @@ NOT_RE_RUN = ("results/benchmark.csv", "results/benchmark_kinematic", "results/q
               "results/thrusters/hardware_split.json")  # timings: measured, not reproducible byte for byte
 ROBUSTNESS_ERROR = 0.3  # a margin slice: the largest listed error up to this (dob where it was run)
 OAT_GRAD_PARAM = "X_dvx"  # the coefficient of the sensitivity slices (the largest OAT range of the paper's loop)
+GRAD_FD_COLUMNS = ("parameter", "grad_fd", "grad_fd_coarse")
 REPORT_COLUMNS = ("result", "tool", "slice", "table", "rows_compared", "rows_identical", "outcome", "detail", "wall_s")
+
+
+class Table(NamedTuple):
+    """A committed CSV, the CSV the slice writes in OUT, the key columns of a row, and the columns compared
+    (None: the whole row as text)."""
+
+    committed: str
+    written: str
+    keys: tuple[str, ...]
+    columns: tuple[str, ...] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,7 +74,7 @@ class Slice:
     tool: str  # the script (experiments/<tool>.py) or "margin_table"
     describe: str
     argv: tuple[str, ...]  # after the script's name; OUT stands for the slice's output folder
-    tables: tuple[tuple[str, str, tuple[str, ...]], ...]  # (committed CSV, CSV written in OUT, key columns)
+    tables: tuple[Table, ...]
     quick: bool = False
 
     @property
@@ -104,7 +117,7 @@ def slices(seeds: int) -> list[Slice]:
         per_seed = os.path.join(folder, "per_seed.csv")
         if tool == "monte_carlo":
             out.append(Slice(folder, tool, f"seeds {opts.get('seed_start', 0)}..+{seeds}", common,
-                             ((per_seed, "per_seed.csv", ("seed",)),), quick=folder == MAIN_JOB))
+                             (Table(per_seed, "per_seed.csv", ("seed",)),), quick=folder == MAIN_JOB))
         elif tool == "robustness":
             errors = [float(e) for e in str(opts["errors"]).split(",")]
             err = max(e for e in errors if e <= ROBUSTNESS_ERROR or e == min(errors))
@@ -113,7 +126,7 @@ def slices(seeds: int) -> list[Slice]:
             point = ("--controllers", ctrl, "--groups", _first(opts["groups"]), "--errors", repr(err))
             out.append(Slice(folder, tool, f"{ctrl}, {_first(opts['groups'])}, error {err:g}, "
                              f"{seeds} seeds", common + point,
-                             ((per_seed, "per_seed.csv", ("controller", "group", "error", "seed")),)))
+                             (Table(per_seed, "per_seed.csv", ("controller", "group", "error", "seed")),)))
         elif tool == "estimation":
             levels = [x.strip() for x in str(opts["sensing"]).split(",")]
             level = next((x for x in levels if x != "perfect"), levels[0])
@@ -123,7 +136,8 @@ def slices(seeds: int) -> list[Slice]:
                      "--sensing", level)
             out.append(Slice(folder, tool, f"{_first(opts['vehicles'])}, {_first(opts['controllers'])}, {level}, "
                              f"{seeds} seeds", common + point,
-                             ((per_seed, "per_seed.csv", ("vehicle", "controller", "actuators", "sensing", "seed")),)))
+                             (Table(per_seed, "per_seed.csv", ("vehicle", "controller", "actuators", "sensing",
+                                                               "seed")),)))
     for cfg in sorted(glob.glob(os.path.join(ROOT, "results", "**", "*_config.json"), recursive=True)):
         cfg = os.path.relpath(cfg, ROOT)
         folder, name = os.path.split(cfg)
@@ -132,45 +146,50 @@ def slices(seeds: int) -> list[Slice]:
             argv = ("--config", cfg, "--plants", "kinematic", "--bounds", "linear", "--percentile-seeds", "0",
                     "--quiet", "--no-figures", "--out", "OUT")
             keys = ("trajectory", "disturbance", "plant", "bounds")
-            tables = tuple((os.path.join(folder, t), t, keys) for t in ("table2.csv", "table3.csv"))
+            tables = tuple(Table(os.path.join(folder, t), t, keys) for t in ("table2.csv", "table3.csv"))
             out.append(Slice(cfg, "reproduce_paper", "kinematic plant, linear reading", argv,
-                             tables + ((os.path.join(folder, "table_readings.csv"), "table_readings.csv",
-                                        keys + ("window",)),)))
+                             tables + (Table(os.path.join(folder, "table_readings.csv"), "table_readings.csv",
+                                             keys + ("window",)),)))
             continue
         base = (design, "--config", cfg, "--quiet", "--no-figures", "--out", "OUT")
         if design == "oat":
             out.append(Slice(cfg, "sensitivity", f"oat, {OAT_GRAD_PARAM}", base + ("--params", OAT_GRAD_PARAM),
-                             ((os.path.join(folder, "oat.csv"), "oat.csv", ("parameter", "scale")),)))
+                             (Table(os.path.join(folder, "oat.csv"), "oat.csv", ("parameter", "scale")),)))
         elif design == "grad":
-            out.append(Slice(cfg, "sensitivity", f"grad, {OAT_GRAD_PARAM}", base + ("--params", OAT_GRAD_PARAM),
-                             ((os.path.join(folder, "gradients.csv"), "gradients.csv", ("parameter",)),)))
+            # jacfwd's tangents are batched: one coefficient's AD columns (and J, which scales the dlogJ columns)
+            # are not the 22-coefficient run's to the bit; the finite differences are runs of their own
+            out.append(Slice(cfg, "sensitivity", f"grad, {OAT_GRAD_PARAM}, finite differences",
+                             base + ("--params", OAT_GRAD_PARAM),
+                             (Table(os.path.join(folder, "gradients.csv"), "gradients.csv", ("parameter",),
+                                    GRAD_FD_COLUMNS),)))
         elif design == "sobol":
             out.append(Slice(cfg, "sensitivity", "sobol, base sample 2", base + ("--n-base", "2"),
-                             ((os.path.join(folder, "sobol_sample.csv"), "sobol_sample.csv", ()),)))
+                             (Table(os.path.join(folder, "sobol_sample.csv"), "sobol_sample.csv", ()),)))
     runs = [os.path.join("results", "robustness", "real", r) for r in ("bluerov2_heavy", "bluerov2_heavy_filter100",
                                                                       "falcon")]  # as docs/robustness.md made it
     if os.path.isfile(os.path.join(ROOT, MARGIN)):
         out.insert(1, Slice(MARGIN, "margin_table", "from its three runs", (*runs, "--out", "OUT/margin.csv"),
-                            ((MARGIN, "margin.csv", ("*",)),), quick=True))
+                            (Table(MARGIN, "margin.csv", ("*",)),), quick=True))
     return out
 
 
-def _rows(path: str, keys: tuple[str, ...]):
-    """(header line, {key: line}) of a CSV read as text; keys () number the rows, ("*",) key by the whole line."""
+def _rows(path: str, keys: tuple[str, ...], columns: tuple[str, ...] | None = None):
+    """(header line, {key: line}) of a CSV read as text; keys () or ("*",) number the rows. ``columns``: each
+    line (and the header) cut to those columns' texts, in that order."""
     with open(path, newline="") as fh:
         lines = fh.read().splitlines()
     header, body = lines[0], lines[1:]
     names = next(csv.reader([header]))
     idx = [names.index(k) for k in keys if k != "*"]
+    cut = None if columns is None else [names.index(c) for c in columns if c in names]
+    if cut is not None:
+        header = ",".join(names[j] for j in cut)
     rows = {}
     for i, line in enumerate(body):
-        if keys == ():
-            rows[i] = line
-        elif keys == ("*",):
-            rows[i] = line
-        else:
-            fields = next(csv.reader([line]))
-            rows[tuple(fields[j] for j in idx)] = line
+        fields = next(csv.reader([line]))
+        if cut is not None:
+            line = ",".join(fields[j] for j in cut)
+        rows[i if keys in ((), ("*",)) else tuple(fields[j] for j in idx)] = line
     return header, rows
 
 
@@ -188,10 +207,12 @@ def _differences(names: list[str], a: str, b: str) -> list[tuple[str, str, str, 
     return out
 
 
-def compare(committed: str, written: str, keys: tuple[str, ...]) -> tuple[int, int, str]:
-    """(rows compared, rows identical, detail): every row of ``written`` against the committed row of its key."""
-    h0, ref = _rows(committed, keys)
-    h1, new = _rows(written, keys)
+def compare(committed: str, written: str, keys: tuple[str, ...], columns: tuple[str, ...] | None = None
+            ) -> tuple[int, int, str]:
+    """(rows compared, rows identical, detail): every row of ``written`` against the committed row of its key
+    (``columns``: those columns of each)."""
+    h0, ref = _rows(committed, keys, columns)
+    h1, new = _rows(written, keys, columns)
     if h0 != h1:
         return 0, 0, "header differs"
     if not new:
@@ -233,9 +254,9 @@ def run_slice(s: Slice, work: str) -> dict:
         return [dict(row, table="", rows_compared=0, rows_identical=0, outcome="failed",
                      detail=f"exit {r.returncode}: {last}")]
     rows = []
-    for committed, written, keys in s.tables:
-        n, same, detail = compare(os.path.join(ROOT, committed), os.path.join(out, written), keys)
-        rows.append(dict(row, table=committed, rows_compared=n, rows_identical=same,
+    for t in s.tables:
+        n, same, detail = compare(os.path.join(ROOT, t.committed), os.path.join(out, t.written), t.keys, t.columns)
+        rows.append(dict(row, table=t.committed, rows_compared=n, rows_identical=same,
                          outcome="reproduced" if n and same == n else "differs", detail=detail))
     return rows
 

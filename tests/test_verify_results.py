@@ -45,6 +45,8 @@ def test_compare_counts_identical_rows_and_names_the_first_difference(tmp_path):
     assert vr.compare(str(a), str(b), ("seed",)) == (
         2, 0, "first at row ('1',): cte_mean_m 0.25 against 0.5 (relative 5.0e-01); largest relative difference "
               "5.0e-01; 1 rows not in the committed table")
+    _csv(b, [[1, 0.25, True]])
+    assert vr.compare(str(a), str(b), ("seed",), ("seed", "cte_mean_m")) == (1, 1, "")  # those columns only
     pd.DataFrame([[0, 0.5]], columns=["seed", "cte_mean"]).to_csv(b, index=False)
     assert vr.compare(str(a), str(b), ("seed",)) == (0, 0, "header differs")
 
