@@ -265,7 +265,8 @@ def build_parser():
     p = cli.script_parser(__doc__, config=False)
     p.add_argument("--quick", action="store_true", help="only the cheap slices (the margin table, the main job)")
     p.add_argument("--seeds", type=int, default=2, help="seeds per slice of a seeded run; default: %(default)s")
-    p.add_argument("--only", default=None, metavar="TEXT", help="only the results whose path contains TEXT")
+    p.add_argument("--only", default=None, metavar="TEXT[,TEXT...]",
+                   help="only the results whose path contains one of the TEXTs")
     p.add_argument("--list", action="store_true", help="print the slices and exit")
     p.add_argument("--out", default=None, help="write the report as CSV here")
     return p
@@ -278,8 +279,9 @@ def main(argv=None):
         cli.int_range("--seeds", args.seeds, 1, 64)
         if args.out is not None:
             cli.writable_folder(os.path.dirname(os.path.abspath(args.out)), "--out")
+    only = None if args.only is None else [t for t in args.only.split(",") if t]
     todo = [s for s in slices(args.seeds)
-            if (s.quick or not args.quick) and (args.only is None or args.only in s.result)]
+            if (s.quick or not args.quick) and (only is None or any(t in s.result for t in only))]
     if not todo:
         parser.error("no committed result matches" + (f" --only {args.only!r}" if args.only else ""))
     if args.list:
