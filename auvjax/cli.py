@@ -769,7 +769,7 @@ def provenance(commit: str | None = None) -> dict:
             return "unknown"
 
     commit = commit or git_commit()
-    return dict(git_commit=commit, git_clean=_CLEAN_AT.get(commit, git_clean()),
+    return dict(git_commit=commit, git_clean=_CLEAN_AT[commit] if commit in _CLEAN_AT else git_clean(),
                 versions=dict(python=platform.python_version(), jax=jax.__version__,
                               **{n: ver(n) for n in ("numpy", "proxsuite", "pandas", "SALib")}),
                 device=str(jax.devices()[0]), machine=f"{platform.machine()}, {os.cpu_count()} CPUs")

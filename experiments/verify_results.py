@@ -14,7 +14,7 @@ with `--config` pointing at that file, so with the options it was made with, nar
     sensitivity   oat: one coefficient (X_dvx), all its seeds    oat.csv, by parameter, scale
                   grad: one coefficient (X_dvx)                  gradients.csv, by parameter: grad_fd,
                                                                  grad_fd_coarse
-                  sobol: the first 2 (D + 1) sample rows          sobol_sample.csv, row by row
+                  sobol: the first 2 (D + 2) sample rows          sobol_sample.csv, row by row
     reproduce     the kinematic plant, the linear reading        table2.csv, table3.csv, table_readings.csv
     margin table  the real-hardware margin.csv from its runs     margin.csv, whole file (no simulation)
 
