@@ -8,7 +8,7 @@ config.json, the counts of QPs checked
 against ProxSuite (the MPC's and, with thrusters, the allocation's) and of those more than 1e-6 away.
 Held errors (--held) are part of a run's identity: runs with different held errors are refused.
 
-    python experiments/margin_table.py results/robustness/real/bluerov2 results/robustness/real/falcon \
+    python experiments/margin_table.py results/robustness/real/bluerov2_heavy results/robustness/real/falcon \
         --out results/robustness/real/margin.csv
 """
 
