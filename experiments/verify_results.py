@@ -99,8 +99,13 @@ def _tool(folder: str) -> str | None:
     return "robustness" if "error_zero" in config else ("monte_carlo" if "n_lost" in config else None)
 
 
-def _first(text: str) -> str:
-    return str(text).split(",")[0].strip()
+def _names(opts: dict, key: str) -> list[str]:
+    """A comma-separated option of a run, as the script read it (``cli.name_list``)."""
+    return cli.name_list(f"--{key}", str(opts[key]))
+
+
+def _first(opts: dict, key: str) -> str:
+    return _names(opts, key)[0]
 
 
 def slices(seeds: int) -> list[Slice]:
@@ -119,22 +124,22 @@ def slices(seeds: int) -> list[Slice]:
             out.append(Slice(folder, tool, f"seeds {opts.get('seed_start', 0)}..+{seeds}", common,
                              (Table(per_seed, "per_seed.csv", ("seed",)),), quick=folder == MAIN_JOB))
         elif tool == "robustness":
-            errors = [float(e) for e in str(opts["errors"]).split(",")]
+            errors = [float(e) for e in _names(opts, "errors")]
             err = max(e for e in errors if e <= ROBUSTNESS_ERROR or e == min(errors))
-            names = [c.strip() for c in str(opts["controllers"]).split(",")]
+            names = _names(opts, "controllers")
             ctrl = "dob" if "dob" in names else names[0]
-            point = ("--controllers", ctrl, "--groups", _first(opts["groups"]), "--errors", repr(err))
-            out.append(Slice(folder, tool, f"{ctrl}, {_first(opts['groups'])}, error {err:g}, "
+            point = ("--controllers", ctrl, "--groups", _first(opts, "groups"), "--errors", repr(err))
+            out.append(Slice(folder, tool, f"{ctrl}, {_first(opts, 'groups')}, error {err:g}, "
                              f"{seeds} seeds", common + point,
                              (Table(per_seed, "per_seed.csv", ("controller", "group", "error", "seed")),)))
         elif tool == "estimation":
-            levels = [x.strip() for x in str(opts["sensing"]).split(",")]
+            levels = _names(opts, "sensing")
             level = next((x for x in levels if x != "perfect"), levels[0])
             if "perfect" in levels and level != "perfect":  # its empty filter columns make the table's floats
                 level = f"perfect,{level}"
-            point = ("--vehicles", _first(opts["vehicles"]), "--controllers", _first(opts["controllers"]),
+            point = ("--vehicles", _first(opts, "vehicles"), "--controllers", _first(opts, "controllers"),
                      "--sensing", level)
-            out.append(Slice(folder, tool, f"{_first(opts['vehicles'])}, {_first(opts['controllers'])}, {level}, "
+            out.append(Slice(folder, tool, f"{_first(opts, 'vehicles')}, {_first(opts, 'controllers')}, {level}, "
                              f"{seeds} seeds", common + point,
                              (Table(per_seed, "per_seed.csv", ("vehicle", "controller", "actuators", "sensing",
                                                                "seed")),)))
