@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import actuators, disturbances, estimator, inversion, metrics, mpc, observer, plants, qp, sensing, structure
+from auvjax import actuators, controllers, disturbances, estimator, metrics, mpc, plants, qp, sensing, structure
 from auvjax.disturbances import DisturbanceParams
 from auvjax.params import FALCON, PAPER_MPC, MPCConfig, VehicleParams
 from auvjax.sensors import SensorConfig
@@ -17,7 +17,7 @@ from auvjax.trajectories import RASTER, Trajectory
 
 PLANTS = ("kinematic", "dynamic")
 INVERSIONS = ("stage", "hold")
-CONTROLLERS = ("paper", "innerloop", "attitude", "dob")  # the keys of LAWS
+CONTROLLERS = controllers.NAMES  # ("paper", "innerloop", "attitude", "dob")
 
 
 # The solver settings for the MPC QPs: ADMM penalty rho = 0.05 instead of the generic 0.1. After 25
@@ -36,18 +36,12 @@ class SimConfig:
     state at every RK4 stage of the period (continuous dynamic inversion, the default);
     "hold" evaluates it once at the sampling instant and holds tau over the period.
 
-    controller: "paper" is Algorithm 1 as published. The variants (docs/robustness.md) keep the
-    MPC and the solver and change what happens around them:
-    "innerloop": tau(t) = M_nom (u/T + K (v_ref(t) - v(t))) + N_nom(s(t), v(t)) at every RK4
-    stage (``inversion.tau_inner``), v_ref ramping from the previous command to the new one
-    over the period, K = ``inner_gain`` (1/s); the MPC's v(k-1) is the previous command.
-    "attitude": "innerloop" plus ``mpc.AttitudeCost`` (weights ``q_att`` on roll, pitch and
-    yaw - initial heading, ``q_rate`` on the angular rates, over the horizon).
-    "dob": "innerloop" minus a disturbance observer's estimate of the lumped model residual
-    (``observer``, bandwidth ``obs_gain`` 1/s per axis, its state integrated with the plant's by
-    RK4): tau = ``inversion.tau_dob``. On the kinematic plant it is "innerloop" (no forces).
-    Each name maps to a small controller value (``LAWS``: ``Paper``, ``InnerLoop``, ``Observed``)
-    that ``step`` calls; a new variant is a new value, not a new branch in ``step``.
+    controller: the controller value (``controllers``: ``Paper``, ``InnerLoop``, ``Attitude``, ``Observed``),
+    with its own gains, or its name ("paper", "innerloop", "attitude", "dob"; ``controllers.named``), which
+    stands for the value with the default gains. "paper" is Algorithm 1 as published; the variants
+    (docs/robustness.md) keep the MPC and the solver and change what happens around them. A name is
+    replaced by its value when the config is made. ``inversion="hold"`` is ``Paper(hold=True)``: either
+    sets both.
 
     stop_lost_m: 0 (the default) simulates every step. A positive value simulates in chunks of
     ``stop_chunk`` steps (the same ``lax.scan`` of ``step`` inside a ``lax.while_loop``) and skips
@@ -77,11 +71,7 @@ class SimConfig:
     dtype: str = "float64"
     cold_steps: int = 2  # first steps solved with qp.iters_cold (start-up transient, no useful warm start)
     qp_structure: bool = True  # solve with ``structure.operators`` (constant-H MPC QPs); False: dense
-    controller: str = "paper"
-    inner_gain: float = 10.0  # K, 1/s: inner velocity loop of "innerloop" and "attitude"
-    q_att: float = 1.0  # "attitude": weight on predicted roll, pitch, yaw - yaw(0), 1/rad^2
-    q_rate: float = 1.0  # "attitude": weight on predicted angular rates, s^2/rad^2
-    obs_gain: float = 2.0  # L, 1/s: "dob" observer bandwidth (docs/robustness.md)
+    controller: controllers.Controller | str = "paper"  # a name becomes controllers.named(name)
     stop_lost_m: float = 0.0  # > 0: skip the rest of a run once it lost the path (see above)
     stop_chunk: int = 20  # steps simulated between two checks of stop_lost_m
     actuators: actuators.Actuators | None = None  # None: the exact wrench (ideal); thrusters: ``actuators``
@@ -105,23 +95,11 @@ class SimConfig:
             raise ValueError(f"stop_lost_m must be >= 0 (0: never stop), got {self.stop_lost_m!r}")
         if self.stop_chunk < 1:
             raise ValueError(f"stop_chunk must be a positive int, got {self.stop_chunk!r}")
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
-        # RK4's real-axis stability limit is 2.78; the inner loop's pole is -K per sub-step h
-        if not (0.0 < self.inner_gain <= 2.0 * self.substeps / self.mpc.T):
-            raise ValueError(f"inner_gain must be in (0, 2 substeps / T] = (0, {2.0 * self.substeps / self.mpc.T:g}] "
-                             f"1/s, got {self.inner_gain!r}")
-        if not (0.0 < self.obs_gain <= 2.0 * self.substeps / self.mpc.T):
-            raise ValueError(f"obs_gain must be in (0, 2 substeps / T] = (0, {2.0 * self.substeps / self.mpc.T:g}] "
-                             f"1/s, got {self.obs_gain!r}")
-        if not (self.q_att >= 0.0 and self.q_rate >= 0.0):
-            raise ValueError(f"q_att and q_rate must be >= 0, got {self.q_att!r}, {self.q_rate!r}")
-        if self.controller != "paper" and self.inversion != "stage":
-            raise ValueError(f"controller {self.controller!r} needs inversion='stage', got {self.inversion!r}")
         if self.plant not in PLANTS:
             raise ValueError(f"plant must be one of {PLANTS}, got {self.plant!r}")
         if self.inversion not in INVERSIONS:
             raise ValueError(f"inversion must be one of {INVERSIONS}, got {self.inversion!r}")
+        self._set_controller()
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
         if self.substeps < 1:
@@ -140,12 +118,22 @@ class SimConfig:
     def steps(self) -> int:
         return self.n_steps if self.n_steps is not None else self.trajectory.n_steps(self.mpc.T)
 
-    @property
-    def attitude_cost(self) -> mpc.AttitudeCost | None:
-        """The extra MPC cost terms (None for the paper's cost); yaw reference: the initial heading."""
-        if self.controller != "attitude":
-            return None
-        return mpc.AttitudeCost(q_att=self.q_att, q_rate=self.q_rate, yaw_ref=self.mpc.s0[5])
+    def _set_controller(self):
+        """Replace a name by its value, fold ``inversion`` into ``Paper.hold`` and check the gains."""
+        ctrl = self.controller
+        if isinstance(ctrl, str):
+            if ctrl not in CONTROLLERS:
+                raise ValueError(f"controller must be one of {CONTROLLERS}, got {ctrl!r}")
+            ctrl = controllers.named(ctrl)
+        if not isinstance(ctrl, controllers.VARIANTS):
+            raise ValueError(f"controller must be a name in {CONTROLLERS} or a controllers value, got {ctrl!r}")
+        if isinstance(ctrl, controllers.Paper):
+            ctrl = dataclasses.replace(ctrl, hold=ctrl.hold or self.inversion == "hold")
+            object.__setattr__(self, "inversion", "hold" if ctrl.hold else "stage")
+        elif self.inversion != "stage":
+            raise ValueError(f"controller {ctrl.name!r} needs inversion='stage', got {self.inversion!r}")
+        ctrl.validate(self.mpc.T, self.substeps)
+        object.__setattr__(self, "controller", ctrl)
 
 
 class Carry(NamedTuple):
@@ -221,143 +209,10 @@ def initial_carry(cfg: SimConfig, key=None) -> Carry:
 def build_qp(cfg: SimConfig, s, v_prev, k, box=None) -> qp.QP:
     """The controller's QP (49) at instant k, with the variant's extra cost terms, if any; ``box``: the
     thrust-aware (lo, hi) bounds (6,) on every stage's increment (``actuators.box_bounds``)."""
-    q = mpc.build_qp(cfg.mpc, cfg.trajectory, s, v_prev, k, law(cfg).cost)
+    q = mpc.build_qp(cfg.mpc, cfg.trajectory, s, v_prev, k, cfg.controller.cost(cfg.mpc))
     if box is None:
         return q
     return q._replace(lb=jnp.tile(box[0], cfg.mpc.N), ub=jnp.tile(box[1], cfg.mpc.N))
-
-
-# The controller variants as small values: what each does around the MPC (its v(k-1), its extra
-# cost, whether its QPs take the structured path) and between two sampling instants (the forces and
-# moments it applies while the plant integrates). ``SimConfig.controller`` names one; ``law(cfg)``
-# builds it. On the kinematic plant only ``tau0`` (recorded) and ``v_prev`` matter.
-
-
-@dataclasses.dataclass(frozen=True)
-class Paper:
-    """Algorithm 1 as published: eq. (52) with the measured v as v(k-1); ``hold``: tau held over T."""
-
-    T: float
-    substeps: int
-    hold: bool = False
-    structured: bool = True
-    cost: mpc.AttitudeCost | None = None
-
-    def v_prev(self, carry: Carry):
-        return carry.v
-
-    def tau0(self, nominal_p, s, v, v_prev, u, dhat):
-        return inversion.tau(nominal_p, s, v, u / self.T)  # eq. (52)
-
-    def advance(self, plant_p, nominal_p, s, v, v_prev, u, dhat, d, *, tau0):
-        vdot = u / self.T  # eq. (51)
-        if self.hold:  # tau0, the sampling instant's eq. (52), held over the period
-            s1, v1 = plants.dynamic_step(plant_p, s, v, lambda s_, v_: tau0, d, self.T, self.substeps)
-        else:
-            s1, v1 = plants.dynamic_step(plant_p, s, v, lambda s_, v_: inversion.tau(nominal_p, s_, v_, vdot), d,
-                                         self.T, self.substeps)
-        return s1, v1, dhat
-
-    def wrench(self, nominal_p, s, v, v_prev, u, t, z):
-        """The law at a control sample (thrusters on): eq. (52) at the sampled state."""
-        return inversion.tau(nominal_p, s, v, u / self.T)
-
-    def z0(self, nominal_p, v, dhat):
-        return dhat  # no observer: the carry's zeros pass through
-
-    def observe(self, nominal_p, s, v, z, tau_m, h):
-        return z
-
-    def dhat_of(self, nominal_p, v, z):
-        return z
-
-
-@dataclasses.dataclass(frozen=True)
-class InnerLoop:
-    """An inner velocity loop of gain K around eq. (52) at every RK4 stage, v_ref ramping from v(k-1)
-    to v(k) over the period; v(k-1) is the previous command. With ``cost``: the ``attitude`` variant
-    (its H depends on the attitude, so its QPs take the generic path)."""
-
-    T: float
-    substeps: int
-    K: float
-    structured: bool = True
-    cost: mpc.AttitudeCost | None = None
-
-    def v_prev(self, carry: Carry):
-        return carry.v_cmd
-
-    def tau_at(self, nominal_p, v_prev, u):
-        def fn(t, s_, v_):
-            return inversion.tau_inner(nominal_p, s_, v_, u / self.T, v_prev + u * (t / self.T), self.K)
-
-        return fn
-
-    def tau0(self, nominal_p, s, v, v_prev, u, dhat):
-        return self.tau_at(nominal_p, v_prev, u)(jnp.zeros((), s.dtype), s, v)
-
-    def advance(self, plant_p, nominal_p, s, v, v_prev, u, dhat, d, *, tau0):
-        s1, v1 = plants.dynamic_step(plant_p, s, v, self.tau_at(nominal_p, v_prev, u), d, self.T, self.substeps,
-                                     timed=True)
-        return s1, v1, dhat
-
-    def wrench(self, nominal_p, s, v, v_prev, u, t, z):
-        """The law at a control sample (thrusters on), v_ref at the sample time."""
-        return self.tau_at(nominal_p, v_prev, u)(t, s, v)
-
-    z0, observe, dhat_of = Paper.z0, Paper.observe, Paper.dhat_of
-
-
-@dataclasses.dataclass(frozen=True)
-class Observed(InnerLoop):
-    """The inner loop minus a disturbance observer's estimate of the model residual (``observer``, gain
-    L per axis): its state z is integrated with the plant's; the carry holds delta_hat."""
-
-    L: float = 2.0
-
-    def tau_at(self, nominal_p, v_prev, u):
-        def fn(t, s_, v_, z_):
-            return inversion.tau_dob(nominal_p, s_, v_, u / self.T, v_prev + u * (t / self.T), self.K,
-                                     observer.estimate(nominal_p, self.L, v_, z_))
-
-        return fn
-
-    def tau0(self, nominal_p, s, v, v_prev, u, dhat):
-        z = observer.z_of(nominal_p, self.L, v, dhat)
-        return self.tau_at(nominal_p, v_prev, u)(jnp.zeros((), s.dtype), s, v, z)
-
-    def advance(self, plant_p, nominal_p, s, v, v_prev, u, dhat, d, *, tau0):
-        s1, v1, z1 = plants.dynamic_step_observed(
-            plant_p, s, v, observer.z_of(nominal_p, self.L, v, dhat), self.tau_at(nominal_p, v_prev, u),
-            lambda s_, v_, z_, tau_: observer.rate(nominal_p, self.L, s_, v_, z_, tau_), d, self.T,
-            substeps=self.substeps)
-        return s1, v1, observer.estimate(nominal_p, self.L, v1, z1)
-
-    def wrench(self, nominal_p, s, v, v_prev, u, t, z):
-        return self.tau_at(nominal_p, v_prev, u)(t, s, v, z)
-
-    def z0(self, nominal_p, v, dhat):
-        return observer.z_of(nominal_p, self.L, v, dhat)
-
-    def observe(self, nominal_p, s, v, z, tau_m, h):
-        return observer.sampled(nominal_p, self.L, s, v, z, tau_m, h)
-
-    def dhat_of(self, nominal_p, v, z):
-        return observer.estimate(nominal_p, self.L, v, z)
-
-
-LAWS = {  # SimConfig.controller -> its value, from cfg's gains and weights
-    "paper": lambda cfg: Paper(cfg.mpc.T, cfg.substeps, hold=cfg.inversion == "hold"),
-    "innerloop": lambda cfg: InnerLoop(cfg.mpc.T, cfg.substeps, cfg.inner_gain),
-    "attitude": lambda cfg: InnerLoop(cfg.mpc.T, cfg.substeps, cfg.inner_gain, structured=False,
-                                      cost=cfg.attitude_cost),
-    "dob": lambda cfg: Observed(cfg.mpc.T, cfg.substeps, cfg.inner_gain, L=cfg.obs_gain),
-}
-
-
-def law(cfg: SimConfig):
-    """The controller value ``cfg.controller`` names (``Paper``, ``InnerLoop`` or ``Observed``)."""
-    return LAWS[cfg.controller](cfg)
 
 
 def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
@@ -370,8 +225,8 @@ def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
     if cfg.sensed:
         seen = carry._replace(s=carry.sense.est.s, v=carry.sense.est.v)
     s, v = seen.s, seen.v
-    ctrl = law(cfg)
-    v_prev = ctrl.v_prev(seen)  # "paper": the measured v; the variants: the previous command
+    ctrl = cfg.controller
+    v_prev = ctrl.v_prev(v, seen.v_cmd)  # "paper": the measured v; the variants: the previous command
     act = cfg.actuators
     if act is not None:  # anti-windup: a command the thrusters could not follow is drawn back toward v
         w = actuators.windup_band(act, c, nominal_p)
@@ -393,19 +248,20 @@ def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
                            lambda: qp.solve(qpk, cfg.qp, warm, ops))
     u = sol.x[:6]  # line 8, eq. (50)
     v_cmd = v_prev + u  # eq. (18)
-    tau = ctrl.tau0(nominal_p, s, v, v_prev, u, carry.dhat)  # line 9, eq. (52) (or a variant)
+    ctx = controllers.Context(plant_p, nominal_p, s, v, v_prev, u, carry.dhat, None, c.T, cfg.substeps)
+    tau = ctrl.tau0(ctx)  # line 9, eq. (52) (or a variant)
     d = disturbances.velocity(dist, key, k, t)
+    ctx = ctx._replace(d=d, tau0=tau)
     act_next, act_out, sense_next, est_out = None, None, None, None
     if cfg.sensed:  # sensors and filter in the loop, at the control rate (``sensing``)
-        s_next, v_next, dhat_next, act_next, act_out, sense_next, est_out = _advance_sensed(
-            cfg, ctrl, plant_p, nominal_p, key, carry, k, v_prev, u=u, tau0=tau, d=d, t=t, box=box)
+        s_next, v_next, dhat_next, act_next, act_out, sense_next, est_out = _advance_sensed(cfg, ctx, key, carry, k,
+                                                                                            t=t, box=box)
     elif cfg.plant == "kinematic":  # line 10
         s_next, v_next, dhat_next = plants.kinematic_step(s, v_cmd, d, c.T, cfg.substeps), v_cmd, carry.dhat
     elif act is None:
-        s_next, v_next, dhat_next = ctrl.advance(plant_p, nominal_p, s, v, v_prev, u, carry.dhat, d, tau0=tau)
+        s_next, v_next, dhat_next = ctrl.advance(ctx)
     else:  # controller -> allocation -> thrusters -> plant at the control rate
-        s_next, v_next, dhat_next, act_next, act_out = _advance_thrusters(cfg, ctrl, plant_p, nominal_p, carry, v_prev,
-                                                                          u, tau, d=d, t=t, box=box)
+        s_next, v_next, dhat_next, act_next, act_out = _advance_thrusters(cfg, ctx, carry, t=t, box=box)
     out = Trace(
         t=t, s=carry.s, v=carry.v, pd=pd, cte=metrics.cross_track_error(carry.s[:3], pd), u=u, v_cmd=v_cmd,
         tau=tau, d=d, qp_x=sol.x, qp_prim_res=sol.prim_res, qp_dual_res=sol.dual_res,
@@ -415,57 +271,56 @@ def step(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,
     return Carry(s_next, v_next, qp.Warm(sol.x, sol.y_box, sol.y_c), v_cmd, dhat_next, act_next, sense_next), out
 
 
-def _advance_thrusters(cfg: SimConfig, ctrl, plant_p, nominal_p, carry: Carry, v_prev, u, tau0, *, d, t, box):
-    """One period with the thrusters in the loop (``actuators.period``); returns the next (s, v, dhat), the
-    thrusters' state and the step's ``ActTrace``."""
-    act, c = cfg.actuators, cfg.mpc
-    hold = isinstance(ctrl, Paper) and ctrl.hold
+def _law(cfg: SimConfig, ctx: controllers.Context):
+    """The controller's law at a control sample and its observer's update, as ``actuators.period`` and
+    ``sensing.period`` call them."""
+    ctrl = cfg.controller
 
     def wrench(tj, s_, v_, z_):
-        return tau0 if hold else ctrl.wrench(nominal_p, s_, v_, v_prev, u, tj, z_)
+        return ctrl.wrench(ctx, tj, s_, v_, z_)
 
     def observe(s_, v_, z_, tau_m, h):
-        return ctrl.observe(nominal_p, s_, v_, z_, tau_m, h)
+        return ctrl.observe(ctx, s_, v_, z_, tau_m, h)
 
-    z = ctrl.z0(nominal_p, carry.v, carry.dhat)
-    s1, v1, z1, st1, per = actuators.period(act, plant_p, c.T, cfg.substeps, wrench, observe, s=carry.s, v=carry.v,
-                                            z=z, st=carry.act, d=d, t0=t)
-    umax = jnp.asarray(c.u_max, carry.s.dtype)
+    return wrench, observe
+
+
+def _act_record(cfg: SimConfig, carry: Carry, per, box) -> ActTrace:
+    umax = jnp.asarray(cfg.mpc.u_max, carry.s.dtype)
     lo, hi = box if box is not None else (-umax, umax)
-    rec = ActTrace(lo, hi, per, carry.act.fault.index, carry.act.fault.t)
-    return s1, v1, ctrl.dhat_of(nominal_p, v1, z1), st1, rec
+    return ActTrace(lo, hi, per, carry.act.fault.index, carry.act.fault.t)
 
 
-def _advance_sensed(cfg: SimConfig, ctrl, plant_p, nominal_p, key, carry: Carry, k, v_prev, *, u, tau0, d, t, box):
+def _advance_thrusters(cfg: SimConfig, ctx: controllers.Context, carry: Carry, *, t, box):
+    """One period with the thrusters in the loop (``actuators.period``); returns the next (s, v, dhat), the
+    thrusters' state and the step's ``ActTrace``."""
+    wrench, observe = _law(cfg, ctx)
+    s1, v1, z1, st1, per = actuators.period(cfg.actuators, ctx.plant_p, ctx.T, cfg.substeps, wrench, observe,
+                                            s=carry.s, v=carry.v, z=cfg.controller.z0(ctx), st=carry.act, d=ctx.d,
+                                            t0=t)
+    return s1, v1, cfg.controller.dhat_of(ctx, v1, z1), st1, _act_record(cfg, carry, per, box)
+
+
+def _advance_sensed(cfg: SimConfig, ctx: controllers.Context, key, carry: Carry, k, *, t, box):
     """One period with the sensors and the filter in the loop (``sensing``), ideal actuators or thrusters:
     returns the next (s, v, dhat), the thrusters' state and ``ActTrace`` (None when ideal), the sensing state
     and the step's ``sensing.Record``."""
-    c = cfg.mpc
-    n_s = sensing.samples(cfg.sensing, c.T, cfg.substeps)
-    hold = isinstance(ctrl, Paper) and ctrl.hold
-    sense = sensing.Tick(cfg.sensing, nominal_p, cfg.est_noise, key, d, k * n_s)
+    n_s = sensing.samples(cfg.sensing, ctx.T, cfg.substeps)
+    sense = sensing.Tick(cfg.sensing, ctx.nominal_p, cfg.est_noise, key, ctx.d, k * n_s)
     s_hat = carry.sense.est.s
-
-    def wrench(tj, s_, v_, z_):
-        return tau0 if hold else ctrl.wrench(nominal_p, s_, v_, v_prev, u, tj, z_)
-
-    def observe(s_, v_, z_, tau_m, h):
-        return ctrl.observe(nominal_p, s_, v_, z_, tau_m, h)
-
-    z = ctrl.z0(nominal_p, carry.sense.est.v, carry.dhat)
+    wrench, observe = _law(cfg, ctx)
+    z = cfg.controller.z0(ctx)
     st1, rec = None, None
     if cfg.actuators is None:
-        s1, v1, z1, e1, (_, drops) = sensing.period(plant_p, c.T, cfg.substeps, n_s, wrench, observe, s=carry.s,
-                                                    v=carry.v, z=z, sense=sense, e=carry.sense, d=d)
+        s1, v1, z1, e1, (_, drops) = sensing.period(ctx.plant_p, ctx.T, cfg.substeps, n_s, wrench, observe,
+                                                    s=carry.s, v=carry.v, z=z, sense=sense, e=carry.sense, d=ctx.d)
     else:
-        s1, v1, z1, st1, per, e1, drops = actuators.period(cfg.actuators, plant_p, c.T, cfg.substeps, wrench, observe,
-                                                           s=carry.s, v=carry.v, z=z, st=carry.act, d=d, t0=t,
-                                                           sense=sense, e=carry.sense)
-        umax = jnp.asarray(c.u_max, carry.s.dtype)
-        lo, hi = box if box is not None else (-umax, umax)
-        rec = ActTrace(lo, hi, per, carry.act.fault.index, carry.act.fault.t)
-    out = sensing.record(e1, s1, v1, d, s_hat, drops)
-    return s1, v1, ctrl.dhat_of(nominal_p, e1.est.v, z1), st1, rec, e1, out
+        s1, v1, z1, st1, per, e1, drops = actuators.period(cfg.actuators, ctx.plant_p, ctx.T, cfg.substeps, wrench,
+                                                           observe, s=carry.s, v=carry.v, z=z, st=carry.act, d=ctx.d,
+                                                           t0=t, sense=sense, e=carry.sense)
+        rec = _act_record(cfg, carry, per, box)
+    out = sensing.record(e1, s1, v1, ctx.d, s_hat, drops)
+    return s1, v1, cfg.controller.dhat_of(ctx, e1.est.v, z1), st1, rec, e1, out
 
 
 def simulate_traced(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehicleParams,

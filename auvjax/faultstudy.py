@@ -1,7 +1,7 @@
 """The thruster-fault study: lost fractions per vehicle, controller, allocation, fault awareness, failed
 thruster and hydrodynamic-model error (``experiments/thrusters.py``; docs/thrusters.md).
 
-Each point is a Monte Carlo study (``montecarlo.run_study``) of ``n_seeds`` seeds: seed i draws its
+Each point is a Monte Carlo study (``mcstudy.run_study``) of ``n_seeds`` seeds: seed i draws its
 disturbance, its plant's errors and its failure time from its own key, so the points share their
 disturbance draws. A point's failed thruster fails at a time uniform over the run (``FaultSpec`` kind
 "thruster"); "none" runs the healthy vehicle. Model errors: uniform +-e on the hydrodynamic
@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from auvjax import montecarlo, robustness, runstore
+from auvjax import mcstudy, montecarlo, robustness, runstore
 from auvjax.thrusters import FaultSpec
 
 RIGID_BODY_ERROR = 0.02  # +-2 % on m and b: measured to a few percent (docs/thrusters.md)
@@ -49,7 +49,7 @@ def configure(cfg: montecarlo.MCConfig, pt: Point, param_error) -> montecarlo.MC
 
 
 def point_row(pt: Point, per_seed) -> dict:
-    """One fault_margin.csv row from a point's per_seed table (``montecarlo.seed_table``)."""
+    """One fault_margin.csv row from a point's per_seed table (``mcstudy.seed_table``)."""
     lost = per_seed.lost.to_numpy(dtype=bool)
     n, k = lost.size, int(lost.sum())
     lo, hi = robustness.wilson_interval(k, n)
@@ -67,9 +67,9 @@ def run_point(cfg: montecarlo.MCConfig, pt: Point, dist, key, n_seeds: int, batc
     from auvjax.params import parse_param_error
 
     c = configure(cfg, pt, parse_param_error(error_spec(pt.error)))
-    st = montecarlo.run_study(c, dist, key, 0, n_seeds, batch_size, n_check, runstore.NoStore())
-    per_seed = montecarlo.seed_table(st.batches, [n for n, _ in c.param_error])
-    check = montecarlo.check_summary(st.batches, 1e-6)
+    st = mcstudy.run_study(c, dist, key, 0, n_seeds, batch_size, n_check, runstore.NoStore())
+    per_seed = mcstudy.seed_table(st.batches, [n for n, _ in c.param_error])
+    check = mcstudy.check_summary(st.batches, 1e-6)
     for name, value in reversed(pt._asdict().items()):
         if name not in per_seed:  # failed_thruster is the run's own column (the same thruster)
             per_seed.insert(0, name, value)

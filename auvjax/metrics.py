@@ -6,6 +6,7 @@ import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 T_SKIP = 5.0  # s: Tables 2 and 3 report the error "after 5 seconds" (statistics: t > T_SKIP)
 # A run is outside the sane envelope when its state is non-finite or leaves these bounds.
@@ -74,3 +75,12 @@ def off_track(t, s, cte, threshold_m, after_s: float = T_SKIP):
     """Per step: outside the envelope, or at t >= after_s (T_SKIP) a cross-track error above threshold_m
     (a NaN error counts). A run's first such step is where it lost the path."""
     return outside_envelope(s, cte) | ((t >= after_s) & ~(cte <= threshold_m))
+
+
+def ci95_mean(x: np.ndarray) -> tuple[float, float]:
+    """Normal-approximation 95 % interval of the mean: mean -+ 1.959964 std / sqrt(n)."""
+    n = x.size
+    if n < 2:
+        return (float("nan"), float("nan"))
+    half = 1.959964 * x.std(ddof=1) / np.sqrt(n)
+    return (float(x.mean() - half), float(x.mean() + half))

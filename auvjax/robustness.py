@@ -87,6 +87,23 @@ MARGIN_COLUMNS = ("controller", "group", "error", "n_seeds", "lost_fraction", "l
 
 PER_SEED = ("seed", "lost", "time_to_loss", "cte_mean", "cte_max", "relaxed_steps", "not_converged_steps",
             "diverged")
+
+
+class MarginBatch(NamedTuple):
+    """One batch of a margin point: the seeds' statistics (``PER_SEED``) and the ProxSuite check errors."""
+
+    seed: np.ndarray
+    lost: np.ndarray
+    time_to_loss: np.ndarray
+    cte_mean: np.ndarray
+    cte_max: np.ndarray
+    relaxed_steps: np.ndarray
+    not_converged_steps: np.ndarray
+    diverged: np.ndarray
+    check_err: np.ndarray  # err_inf of every MPC QP of the checked seeds, flat
+    alloc_check_err: np.ndarray  # the allocation QPs' (thrusters with allocation "qp"), flat
+
+
 SEED_COLUMNS = ("controller", "group", "error", "seed", "lost", "time_to_loss_s", "cte_mean_m", "cte_max_m",
                 "state_limit_relaxed_steps", "qp_not_converged_steps", "diverged")
 
@@ -124,7 +141,7 @@ def run_margin(configs: dict, groups, errors, dist, base_key, n_seeds: int, batc
     import jax.numpy as jnp
     import pandas as pd
 
-    from auvjax import montecarlo, study
+    from auvjax import mcstudy, montecarlo, runstore, study
 
     names = param_error(groups, held)
     if any(cfg.param_error != names for cfg in configs.values()):
@@ -151,24 +168,26 @@ def run_margin(configs: dict, groups, errors, dist, base_key, n_seeds: int, batc
             res = jax.tree.map(np.asarray, montecarlo.run_batch_sharded(cfg, dist, base_key, jnp.asarray(bt.seeds),
                                                                         n_dev, fr))
             walls.append((time.time() - tb, bt.n))
-            b = {k: np.asarray(getattr(res, k))[:bt.n] for k in PER_SEED if k != "seed"}
-            b["seed"] = np.asarray(bt.seeds[:bt.n], dtype=np.int64)
-            todo = [i for i in range(bt.n) if bt.seeds[i] < n_check and not b["lost"][i]]
-            b["check_err"], b["alloc_check_err"] = np.zeros(0), np.zeros(0)
+            b = MarginBatch(np.asarray(bt.seeds[:bt.n], dtype=np.int64),
+                            *(np.asarray(getattr(res, k))[:bt.n] for k in PER_SEED[1:]), np.zeros(0), np.zeros(0))
+            todo = [i for i in range(bt.n) if bt.seeds[i] < n_check and not b.lost[i]]
             if not todo:
                 return b, None
 
             def checks(b=b, res=res, todo=todo):
-                b["check_err"] = montecarlo.check_runs(cfg.sim, res, todo).reshape(-1)
+                b = b._replace(check_err=mcstudy.check_runs(cfg.sim, res, todo).reshape(-1))
                 act = cfg.sim.actuators
                 if act is not None and act.allocation == "qp":  # the allocation QPs as well ("pinv" has none)
-                    b["alloc_check_err"] = montecarlo.check_alloc_runs(cfg.sim, res, todo).reshape(-1)
+                    b = b._replace(alloc_check_err=mcstudy.check_alloc_runs(cfg.sim, res, todo).reshape(-1))
+                return b
             return b, checks
 
-        done, _ = study.run_batches(plan, compute, store, saved, progress=progress)
+        done, _ = study.run_batches(plan, compute, store, saved, progress=progress,
+                                    decode=lambda arrays: runstore.unflatten(MarginBatch, arrays),
+                                    valid=lambda b, bt: all(v is not None for v in b))
         for frac, members in points.items():
             parts = [done[bt.key] for bt in plan if frac_of[bt.key] == frac]
-            cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            cat = {k: np.concatenate([getattr(p, k) for p in parts]) for k in MarginBatch._fields}
             alloc = cat.pop("alloc_check_err")
             errs = np.concatenate([cat.pop("check_err"), alloc])  # the MPC's QPs, then the allocation's
             for g, e in members:
@@ -186,8 +205,6 @@ def run_margin(configs: dict, groups, errors, dist, base_key, n_seeds: int, batc
     rank = {**{c: i for i, c in enumerate(configs)}, **{g: i for i, g in enumerate(groups)}}
     margin = pd.DataFrame(sorted(margin, key=lambda r: (rank[r["controller"]], rank[r["group"]], r["error"])),
                           columns=list(MARGIN_COLUMNS))
-    seeds = pd.concat(per_seed, ignore_index=True).rename(columns={
-        "time_to_loss": "time_to_loss_s", "cte_mean": "cte_mean_m", "cte_max": "cte_max_m",
-        "relaxed_steps": "state_limit_relaxed_steps", "not_converged_steps": "qp_not_converged_steps"})
+    seeds = pd.concat(per_seed, ignore_index=True).rename(columns=mcstudy.COLUMN_OF)
     return Margin(margin, seeds[list(SEED_COLUMNS)], pd.DataFrame(checks), timing,
                   len(configs) * len(points) * n_seeds)

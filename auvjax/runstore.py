@@ -101,8 +101,9 @@ class RunStore:
         found = (_BATCH_RE.match(n) for n in os.listdir(self.batch_dir))
         return sorted(int(m.group(1)) for m in found if m)
 
-    def save(self, lo: int, arrays: dict) -> None:
-        io.write_npz(self.path(lo), **arrays)
+    def save(self, lo: int, arrays) -> None:
+        """Write batch ``lo``: a dict of arrays, or a named record (``flatten``)."""
+        io.write_npz(self.path(lo), **(flatten(arrays) if hasattr(arrays, "_fields") else arrays))
 
     def load(self, lo: int) -> dict | None:
         """The arrays of batch ``lo``; None when it is missing or unreadable (then it is recomputed)."""
@@ -112,9 +113,40 @@ class RunStore:
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             return None
 
-    def finish(self) -> None:
-        """The final outputs are written: the batch files are no longer needed."""
-        shutil.rmtree(self.batch_dir, ignore_errors=True)
+    def finish(self, whole: bool = False) -> None:
+        """The final outputs are written: the batch files are no longer needed (``whole``: nor the
+        folder, a run store of its own beside the outputs)."""
+        shutil.rmtree(self.folder if whole else self.batch_dir, ignore_errors=True)
+
+
+def flatten(record, prefix: str = "") -> dict:
+    """A named record (a NamedTuple of arrays, records nested) as {"field.subfield": array}; None fields
+    are left out."""
+    out = {}
+    for name, value in zip(record._fields, record):
+        if value is None:
+            continue
+        if hasattr(value, "_fields"):
+            out.update(flatten(value, f"{prefix}{name}."))
+        else:
+            out[prefix + name] = np.asarray(value)
+    return out
+
+
+def unflatten(cls, arrays: dict, nested: dict | None = None, prefix: str = ""):
+    """The ``cls`` record of ``flatten``'s arrays; ``nested`` maps a field's path to its record class
+    ("result", "result.sensing"). A field with no array is None (an older file's missing field)."""
+    nested = nested or {}
+    values = {}
+    for name in cls._fields:
+        key = prefix + name
+        if key in arrays:
+            values[name] = arrays[key]
+        elif key in nested and any(k.startswith(key + ".") for k in arrays):
+            values[name] = unflatten(nested[key], arrays, nested, key + ".")
+        else:
+            values[name] = None
+    return cls(**values)
 
 
 class NoStore:
@@ -123,10 +155,10 @@ class NoStore:
     def completed(self) -> list[int]:
         return []
 
-    def save(self, lo: int, arrays: dict) -> None:
+    def save(self, lo: int, arrays) -> None:
         pass
 
-    def finish(self) -> None:
+    def finish(self, whole: bool = False) -> None:
         pass
 
 

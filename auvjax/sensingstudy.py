@@ -1,13 +1,13 @@
 """The sensing study: tracking and estimator consistency per vehicle, controller, actuators and sensor noise
 level (``experiments/estimation.py``; docs/estimation.md).
 
-Each point is a Monte Carlo study (``montecarlo.run_study``) of ``n_seeds`` seeds on the nominal model:
+Each point is a Monte Carlo study (``mcstudy.run_study``) of ``n_seeds`` seeds on the nominal model:
 seed i draws its disturbance, its sensor noise and its filter's initial error from its own key, so the
 points share their disturbance draws. Sensing ``perfect`` is today's loop (the controller sees the true
 state); ``default``, ``default_x2``, ``default_x4`` (or a [sensors] file) put the shipped sensors, their
 noise doubled or quadrupled, and the EKF in the loop (``sensing``).
 
-A row of consistency.csv (``COLUMNS``), from the point's per_seed table (``montecarlo.seed_table``):
+A row of consistency.csv (``COLUMNS``), from the point's per_seed table (``mcstudy.seed_table``):
 
 - lost_fraction: lost seeds (diverged ones included) over all seeds;
 - cte_mean_median_m: median of the per-seed mean cross-track error over the seeds that kept the path;
@@ -28,7 +28,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from auvjax import montecarlo, robustness, runstore, sensing, sensors
+from auvjax import mcstudy, montecarlo, robustness, runstore, sensing, sensors
 
 COLUMNS = ("vehicle", "controller", "actuators", "sensing", "n_seeds", "lost_fraction", "cte_mean_median_m",
            "est_rmse_pos_median_m", "est_rmse_vel_median_mps", "nees_mean", "state_dim", "nees_in_bounds_fraction")
@@ -98,9 +98,9 @@ def run_point(cfg: montecarlo.MCConfig, pt: Point, dist, key, n_seeds: int, batc
               est_noise=None):
     """(row, per_seed table, ProxSuite check summary, first batch's wall time) of one point."""
     c = configure(cfg, pt, est_noise)
-    st = montecarlo.run_study(c, dist, key, 0, n_seeds, batch_size, n_check, runstore.NoStore())
-    per_seed = montecarlo.seed_table(st.batches, [n for n, _ in c.param_error])
-    check = montecarlo.check_summary(st.batches, 1e-6)
+    st = mcstudy.run_study(c, dist, key, 0, n_seeds, batch_size, n_check, runstore.NoStore())
+    per_seed = mcstudy.seed_table(st.batches, [n for n, _ in c.param_error])
+    check = mcstudy.check_summary(st.batches, 1e-6)
     for name, value in reversed(pt._asdict().items()):
         per_seed.insert(0, name, value)
     return point_row(pt, per_seed), per_seed, check, st.first_batch_s

@@ -36,7 +36,7 @@ import pandas as pd
 from SALib.analyze import sobol as salib_analyze
 from SALib.sample import sobol as salib_sample
 
-from auvjax import montecarlo
+from auvjax import metrics, montecarlo, runstore
 from auvjax import params as vparams
 
 COEFFS = vparams.PERTURBABLE  # the columns of every scale matrix
@@ -168,8 +168,21 @@ def _run_many_on_devices(cfg, dist, base_key, seeds, scales):
     return fn(dist, base_key, put(seeds), put(scales))
 
 
+class DesignBatch(NamedTuple):
+    """One batch of a design's runs (``evaluate``): their seeds and plant scales, and their statistics."""
+
+    seed: np.ndarray  # (n,) the runs' disturbance seeds
+    scales: np.ndarray  # (n, len(COEFFS)) the runs' plant scale factors
+    stats: RunStats  # (n,) each
+
+
+def load_batch(arrays: dict) -> DesignBatch:
+    """A ``DesignBatch`` from its run-store arrays."""
+    return runstore.unflatten(DesignBatch, arrays, {"stats": RunStats})
+
+
 def evaluate(cfg: montecarlo.MCConfig, dist, base_key, seeds, scales, batch_size: int | None = None,
-             on_batch: Callable[[int], None] | None = None) -> RunStats:
+             on_batch: Callable[[int], None] | None = None, *, store=None, saved=(), key_offset: int = 0) -> RunStats:
     """Every row of ``scales`` over every seed, split over the local devices when a batch divides.
 
     Args:
@@ -183,10 +196,17 @@ def evaluate(cfg: montecarlo.MCConfig, dist, base_key, seeds, scales, batch_size
             ``cfg.vector_width``. The last batch is padded by repeating its first run, so every
             batch has one shape.
         on_batch: called with the number of real runs after each batch (progress).
+        store, saved: the run store the batches are saved to (``runstore.RunStore``; None: nothing saved)
+            and the keys it holds from an interrupted run of the same options (``--resume``): those batches
+            are loaded, if their seeds and scales are this design's, instead of computed (``study.run_batches``).
+        key_offset: the run-store key of the first run (a design evaluated in several calls gives each
+            call its own keys: the index of its first run in the whole design).
 
     Returns:
         ``RunStats`` of NumPy arrays with axes (points, seeds).
     """
+    from auvjax import study
+
     seeds = np.asarray(seeds)
     scales = np.asarray(scales, dtype=float)
     if scales.ndim != 2 or scales.shape[1] != len(COEFFS):
@@ -198,14 +218,26 @@ def evaluate(cfg: montecarlo.MCConfig, dist, base_key, seeds, scales, batch_size
     batch_size = batch_size or total
     if batch_size % cfg.vector_width:
         raise ValueError(f"batch_size ({batch_size}) must be a multiple of vector_width ({cfg.vector_width})")
-    parts = []
+    plan, rows = [], {}
     for lo in range(0, total, batch_size):
         n = min(batch_size, total - lo)
         idx = np.concatenate([np.arange(lo, lo + n), np.full(batch_size - n, lo)])
+        plan.append(study.Batch(key_offset + lo, all_seeds[idx], n))
+        rows[key_offset + lo] = idx
+
+    def compute(bt):
+        idx = rows[bt.key]
         res = _run_many_on_devices(cfg, dist, base_key, all_seeds[idx], all_scales[idx])
-        parts.append(jax.tree.map(lambda a: np.asarray(a)[:n], res))
-        if on_batch is not None:
-            on_batch(n)
+        stats = jax.tree.map(lambda a: np.asarray(a)[:bt.n], res)
+        return DesignBatch(bt.seeds[:bt.n], all_scales[idx][:bt.n], stats), None
+
+    def valid(b, bt):  # the design's points: the same seeds (checked by run_batches) and scales
+        return (b.stats is not None and all(f is not None for f in b.stats)
+                and np.array_equal(b.scales, all_scales[rows[bt.key]][:bt.n]))
+
+    done, _ = study.run_batches(plan, compute, store if store is not None else runstore.NoStore(), saved,
+                                valid=valid, progress=on_batch, decode=load_batch)
+    parts = [done[bt.key].stats for bt in plan]
     return RunStats(*(np.concatenate(f).reshape(n_pts, n_seeds) for f in zip(*parts)))
 
 
@@ -218,7 +250,7 @@ def summarise(r: RunStats, threshold: float) -> pd.DataFrame:
     rows = []
     for cm, cx, dv, lo in zip(r.cte_mean, r.cte_max, r.diverged, r.lost):
         ok = ~lo
-        lo_ci, hi_ci = montecarlo.ci95_mean(cm[ok])
+        lo_ci, hi_ci = metrics.ci95_mean(cm[ok])
         J = float(np.mean(np.where(lo, threshold, cm)))
         rows.append(dict(n_seeds=cm.size, cte_mean_mean=float(cm[ok].mean()) if ok.any() else float("nan"),
                          cte_mean_ci95_low=lo_ci, cte_mean_ci95_high=hi_ci,
@@ -374,11 +406,13 @@ def sobol(problem: dict, n_base: int, evaluator: Callable[[np.ndarray], dict], s
     return X, out, {k: sobol_indices(problem, out[k], seed, num_resamples) for k in names}
 
 
-def closed_loop_evaluator(cfg, dist, base_key, seeds, coeffs, batch_size=None, on_batch=None):
+def closed_loop_evaluator(cfg, dist, base_key, seeds, coeffs, batch_size=None, on_batch=None, *, store=None,
+                          saved=()):
     """The closed loop as a Sobol evaluator.
 
     Args:
-        cfg, dist, base_key, seeds, batch_size, on_batch: as for ``evaluate``.
+        cfg, dist, base_key, seeds, batch_size, on_batch, store, saved: as for ``evaluate``; the evaluator's
+            calls take the sample's rows in order, each call's run-store keys after the last call's.
         coeffs: the coefficients the sample's columns scale (the others stay 1.0).
 
     Returns:
@@ -387,9 +421,12 @@ def closed_loop_evaluator(cfg, dist, base_key, seeds, coeffs, batch_size=None, o
         for reading, not for indices.
     """
     threshold = loss_threshold(cfg)
+    runs_before = [0]  # runs of the earlier calls: this call's first run-store key
 
     def evaluator(x):
-        r = evaluate(cfg, dist, base_key, seeds, full_scales(coeffs, x), batch_size, on_batch)
+        r = evaluate(cfg, dist, base_key, seeds, full_scales(coeffs, x), batch_size, on_batch, store=store,
+                     saved=saved, key_offset=runs_before[0])
+        runs_before[0] += x.shape[0] * len(seeds)
         s = summarise(r, threshold)
         return {"y": s.log_J.to_numpy(), "lost_fraction": s.lost_fraction.to_numpy(),
                 "cte_mean_tracked": s.cte_mean_mean.to_numpy()}
@@ -471,7 +508,8 @@ def fd_design(coeffs, h: float) -> np.ndarray:
     return full_scales(coeffs, np.concatenate([1.0 + h * eye, 1.0 - h * eye]))
 
 
-def grad_fd(cfg, dist, base_key, seeds, coeffs, h: float, batch_size=None, on_batch=None):
+def grad_fd(cfg, dist, base_key, seeds, coeffs, h: float, batch_size=None, on_batch=None, *, store=None, saved=(),
+            key_offset: int = 0):
     """dJ/d scale by central differences (J(1 + h) - J(1 - h)) / 2h through ``evaluate`` (the same
     engine as oat and sobol).
 
@@ -479,12 +517,13 @@ def grad_fd(cfg, dist, base_key, seeds, coeffs, h: float, batch_size=None, on_ba
         cfg, dist, base_key, seeds: as for ``grad_ad``.
         coeffs: the P coefficients (names of ``COEFFS``).
         h: the relative step.
-        batch_size, on_batch: as for ``evaluate``.
+        batch_size, on_batch, store, saved, key_offset: as for ``evaluate``.
 
     Returns:
         ((P,) gradient in m per unit scale, (2P,) lost fraction at the points of ``fd_design``).
     """
-    r = evaluate(cfg, dist, base_key, seeds, fd_design(coeffs, h), batch_size, on_batch)
+    r = evaluate(cfg, dist, base_key, seeds, fd_design(coeffs, h), batch_size, on_batch, store=store, saved=saved,
+                 key_offset=key_offset)
     s = summarise(r, loss_threshold(cfg))
     J = s.cte_censored_mean.to_numpy()
     p = len(coeffs)
@@ -531,11 +570,17 @@ class Timer:
         return dict(runs=self.runs, first_batch_s_incl_compile=self.first_s, s_per_run_after_first_batch=per)
 
 
+def _plots():
+    from auvjax import plots  # matplotlib: only when a figure is drawn
+
+    return plots
+
+
 class Design(NamedTuple):
     """A finished design (``run_oat``, ``run_sobol``, ``run_grad``)."""
 
     tables: dict  # file name -> DataFrame
-    figures: list  # (file name, ``plots`` function name, its table)
+    figures: list  # (file name, draw): draw(path) writes the figure (``plots``, imported when drawn)
     extra: dict  # the design's entries of <design>_config.json
     lost_fraction: float  # of all the design's runs (grad: of the nominal seeds)
     text: str  # the table to print
@@ -547,7 +592,7 @@ def batch_for(runs: int, batch_size: int, vector_width: int) -> int:
 
 
 def run_oat(cfg: montecarlo.MCConfig, dist, base_key, seeds, params, half_range: float, points: int,
-            batch_size: int = 0, *, timer: Timer | None = None) -> Design:
+            batch_size: int = 0, *, timer: Timer | None = None, store=None, saved=()) -> Design:
     """One parameter at a time: every grid scale x every seed.
 
     Args:
@@ -556,6 +601,7 @@ def run_oat(cfg: montecarlo.MCConfig, dist, base_key, seeds, params, half_range:
         half_range, points: the grid 1 -+ half_range in ``points`` (odd) scales (``oat_grid``).
         batch_size: runs per compiled call (0: all points of one parameter x all seeds).
         timer: progress.
+        store, saved: the run store and its saved keys (``evaluate``; ``--resume``).
 
     Returns:
         ``Design`` with oat.csv and oat_tornado.csv.
@@ -564,7 +610,7 @@ def run_oat(cfg: montecarlo.MCConfig, dist, base_key, seeds, params, half_range:
     grid = oat_grid(half_range, points)
     design = oat_design(params, grid)
     r = evaluate(cfg, dist, base_key, seeds, design, batch_for(points * len(seeds), batch_size, cfg.vector_width),
-                 timer)
+                 timer, store=store, saved=saved)
     table = oat_table(params, grid, r, threshold)
     tor = tornado_table(table)
     lost = float(np.mean(r.lost))
@@ -572,13 +618,14 @@ def run_oat(cfg: montecarlo.MCConfig, dist, base_key, seeds, params, half_range:
                  n_runs=int(design.shape[0] * len(seeds)), top5=tor.parameter.head(5).tolist(),
                  lost_fraction_overall=lost)
     return Design({"oat.csv": table, "oat_tornado.csv": tor},
-                  [("oat_curves.png", "oat_curves", table), ("oat_tornado.png", "tornado", tor)],
+                  [("oat_curves.png", lambda path: _plots().oat_curves(table, path)),
+                   ("oat_tornado.png", lambda path: _plots().tornado(tor, path))],
                   extra, lost, tor.head(10).to_string(index=False))
 
 
 def run_sobol(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, bound: float, n_base: int,
               sample_seed: int = 0, *, resamples: int = 1000, batch_size: int = 0,
-              timer: Timer | None = None) -> Design:
+              timer: Timer | None = None, store=None, saved=()) -> Design:
     """First-order and total Sobol indices of log J and of the lost fraction (SALib, Saltelli sampling).
 
     Args:
@@ -590,6 +637,7 @@ def run_sobol(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, bound: flo
         resamples: bootstrap resamples for the 95 % intervals.
         batch_size: runs per compiled call (0: 32 sample rows x all seeds).
         timer: progress.
+        store, saved: the run store and its saved keys (``evaluate``; ``--resume``).
 
     Returns:
         ``Design`` with sobol.csv and sobol_sample.csv.
@@ -599,7 +647,8 @@ def run_sobol(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, bound: flo
     rows = n_base * (len(names) + 2)
     rows_per_call = max(1, (batch_size or 32 * n_seeds) // n_seeds)
     ev = closed_loop_evaluator(cfg, dist, base_key, seeds, list(names),
-                               batch_for(rows_per_call * n_seeds, batch_size, cfg.vector_width), timer)
+                               batch_for(rows_per_call * n_seeds, batch_size, cfg.vector_width), timer, store=store,
+                               saved=saved)
     X, outs, idx = sobol(problem, n_base, ev, seed=sample_seed, rows_per_call=rows_per_call,
                          num_resamples=resamples, analyse=("y", "lost_fraction"))
     lost = float(np.mean(outs["lost_fraction"]))
@@ -612,12 +661,13 @@ def run_sobol(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, bound: flo
                  salib="SALib.sample.sobol.sample(calc_second_order=False, scramble=True) + "
                        "SALib.analyze.sobol.analyze(calc_second_order=False, conf_level=0.95)",
                  top5_ST=table.sort_values("ST", ascending=False).parameter.head(5).tolist())
-    return Design({"sobol.csv": table, "sobol_sample.csv": sample}, [("sobol.png", "sobol_bars", table)],
+    return Design({"sobol.csv": table, "sobol_sample.csv": sample},
+                  [("sobol.png", lambda path: _plots().sobol_bars(table, path))],
                   extra, lost, table.round(4).to_string(index=False))
 
 
 def run_grad(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, fd_step: float, fd_step_coarse: float = 0.0,
-             batch_size: int = 0, *, timer: Timer | None = None) -> Design:
+             batch_size: int = 0, *, timer: Timer | None = None, store=None, saved=()) -> Design:
     """dJ/d(scale) at Table 1 by ``jax.jacfwd`` through the closed loop (``grad_ad``), against central
     differences (``grad_fd``) at ``fd_step`` and, when positive, a coarse ``fd_step_coarse``.
 
@@ -627,6 +677,8 @@ def run_grad(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, fd_step: fl
         fd_step, fd_step_coarse: the relative steps of the differences (coarse 0: none).
         batch_size: runs per compiled call of the differences (0: 2 runs per coefficient).
         timer: progress of the differences (restarted after the AD gradient).
+        store, saved: the run store and its saved keys of the differences' batches (``evaluate``; ``--resume``);
+            the AD gradient, one program, is computed again on a resume.
 
     Returns:
         ``Design`` with gradients.csv.
@@ -638,8 +690,9 @@ def run_grad(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, fd_step: fl
     ad_s = time.time() - tg
     if timer is not None:
         timer.restart()
+    n_fd = 2 * len(names) * len(seeds)  # runs of one difference: the next one's first run-store key
     fds = [grad_fd(cfg, dist, base_key, seeds, names, h, batch_for(2 * len(names), batch_size, cfg.vector_width),
-                   timer) for h in steps_fd]
+                   timer, store=store, saved=saved, key_offset=i * n_fd) for i, h in enumerate(steps_fd)]
     table = gradient_table(names, J, g_ad, fds[0][0])
     if len(fds) > 1:
         table["grad_fd_coarse"] = fds[1][0]
@@ -648,8 +701,8 @@ def run_grad(cfg: montecarlo.MCConfig, dist, base_key, seeds, names, fd_step: fl
                  ad_s_incl_compile=ad_s, fd_lost_fraction_max=float(max(f[1].max() for f in fds)),
                  top5_abs_dlogJ_dlogp=top5)
     text = f"J = {J:.6g} m at Table 1 ({n_lost} of {len(seeds)} seeds lost)\n" + table.to_string(index=False)
-    return Design({"gradients.csv": table}, [("gradients.png", "gradient_bars", table)], extra,
-                  n_lost / len(seeds), text)
+    return Design({"gradients.csv": table}, [("gradients.png", lambda path: _plots().gradient_bars(table, path))],
+                  extra, n_lost / len(seeds), text)
 
 
 OUTPUT = ("J = mean over seeds of the per-seed mean cross-track error after 5 s, a lost seed counted as the loss "

@@ -1,8 +1,8 @@
 """A study as batches of runs: each batch loaded from the run store, or computed, checked and saved.
 
-``run_batches`` is the one load-or-compute-check-save loop of the studies (``montecarlo.run_study``,
-``robustness.run_margin``): a batch saved by an earlier, interrupted run of the same options is
-loaded (``--resume``); any other is computed, its ProxSuite check runs in a worker thread while
+``run_batches`` is the one load-or-compute-check-save loop of the studies (``mcstudy.run_study``,
+``robustness.run_margin``, ``sensitivity.evaluate``): a batch saved by an earlier, interrupted run of the
+same options is loaded (``--resume``); any other is computed, its ProxSuite check runs in a worker thread while
 the next batch computes, and it is saved once checked. No JAX here: ``compute`` brings it.
 """
 
@@ -31,21 +31,23 @@ class Batch(NamedTuple):
 
 
 def run_batches(batches, compute: Callable, store, saved=(), valid: Callable | None = None,
-                progress: Callable | None = None) -> tuple[dict, int]:
+                progress: Callable | None = None, decode: Callable | None = None) -> tuple[dict, int]:
     """The load-or-compute-check-save loop.
 
     Args:
         batches: the ``Batch`` es to run, in order.
-        compute: ``compute(batch) -> (arrays, check)``: the batch's arrays (a dict of NumPy arrays
-            with ``seed``, the real seeds) and ``check``, None or a function of no arguments that
-            adds the ProxSuite check's arrays to ``arrays`` (run in a worker thread, then saved).
-        store: the run store (``runstore.RunStore`` or ``NoStore``): ``load(key)``, ``save(key, arrays)``.
+        compute: ``compute(batch) -> (record, check)``: the batch's named record (a NamedTuple of NumPy
+            arrays with ``seed``, the real seeds) and ``check``, None or a function of no arguments that
+            returns the record with the ProxSuite check's arrays added (run in a worker thread, then saved).
+        store: the run store (``runstore.RunStore`` or ``NoStore``): ``load(key)``, ``save(key, record)``.
         saved: the keys the store holds from an earlier run of the same options (empty: compute all).
-        valid: an extra test a loaded batch must pass (e.g. a field an older format lacks).
+        valid: ``valid(record, batch)``, an extra test a loaded batch must pass (e.g. a field an older
+            format lacks, or the design points it ran).
         progress: called with each batch's number of real seeds.
+        decode: the record of a loaded batch's arrays (``runstore.unflatten``).
 
     Returns:
-        ({key: arrays}, the number of batches loaded instead of computed).
+        ({key: record}, the number of batches loaded instead of computed).
     """
     done, n_loaded, pending = {}, 0, []
     saved = set(saved)
@@ -53,8 +55,10 @@ def run_batches(batches, compute: Callable, store, saved=(), valid: Callable | N
         for bt in batches:
             if bt.key in saved:
                 b = store.load(bt.key)
-                if (b is not None and np.array_equal(b.get("seed"), bt.seeds[:bt.n])
-                        and (valid is None or valid(b))):
+                if b is not None and decode is not None:
+                    b = decode(b)
+                if (b is not None and np.array_equal(getattr(b, "seed", None), bt.seeds[:bt.n])
+                        and (valid is None or valid(b, bt))):
                     done[bt.key], n_loaded = b, n_loaded + 1
                     if progress:
                         progress(bt.n)
@@ -68,7 +72,7 @@ def run_batches(batches, compute: Callable, store, saved=(), valid: Callable | N
             else:
                 if len(pending) >= MAX_PENDING_CHECKS:  # the check sets the pace
                     pending.pop(0).result()
-                pending.append(pool.submit(_check_and_save, store, bt.key, b, check))
+                pending.append(pool.submit(_check_and_save, store, bt.key, done, check))
             if progress:
                 progress(bt.n)
         for fut in pending:
@@ -76,6 +80,7 @@ def run_batches(batches, compute: Callable, store, saved=(), valid: Callable | N
     return done, n_loaded
 
 
-def _check_and_save(store, key, arrays, check):
-    check()
-    store.save(key, arrays)
+def _check_and_save(store, key, done, check):
+    b = check()
+    done[key] = b
+    store.save(key, b)

@@ -16,13 +16,13 @@ dynamic plant. In one run, side by side:
   (``check.check_many`` on ``closedloop.qp_data_from_states``) over every QP of the first --check-seeds
   seeds of the configuration. The plant is nominal (a zero error on X_vx, see ``run_config``).
 - proxsuite_check: the ProxSuite check of every QP of one batch of --check-batch seeds on its own, as the
-  main job runs it (``montecarlo.check_runs``: the QPs of 4 runs at a time rebuilt in JAX as arrays, then
+  main job runs it (``mcstudy.check_runs``: the QPs of 4 runs at a time rebuilt in JAX as arrays, then
   ``check.check_many`` (one thread, see its docstring) warm-started at the JAX solution); QPs/s in the table
   and benchmark.json, with the rebuild's share (``build_s``, timed apart).
 - --check-rate-only: nothing else but ``check_rates``: every QP of --check-batch seeds (dynamic plant,
   nominal) rebuilt once, then on those same QPs, interleaved, the median of --repeats runs of each: a
   new ProxSuite object per QP (its ProxSuite part alone, the NumPy work done beforehand),
-  ``check.check_many``, and ``montecarlo.check_runs`` (the rebuild included); QPs/s printed and written
+  ``check.check_many``, and ``mcstudy.check_runs`` (the rebuild included); QPs/s printed and written
   to <out>/check_rate.json.
 - --hardware-only: nothing else but ``hardware_split``: the compiled closed loop's time per MPC step
   (best of --repeats, compile excluded) on the BlueROV2 Heavy, `dob`, raster at its feasible time scale,
@@ -217,7 +217,7 @@ def run_config(spec: dict) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from auvjax import closedloop, disturbances, montecarlo
+    from auvjax import closedloop, disturbances, mcstudy, montecarlo
 
     plant, dtype, seeds, bs = spec["plant"], spec["dtype"], spec["seeds"], spec["batch_size"]
     bs = min(bs, seeds)
@@ -252,7 +252,7 @@ def run_config(spec: dict) -> dict:
     wall = float(np.median(walls))
     extra = {"walls": walls, "vector_width": w, "devices": n_dev}
     n_check = min(spec["check_seeds"], batches[0][1])
-    err = montecarlo.check_runs(sim, first, range(n_check))
+    err = mcstudy.check_runs(sim, first, range(n_check))
     extra["qps_checked"] = int(n_check * sim.steps)
     extra["not_converged_steps"] = int(np.sum(np.asarray(first.not_converged_steps)))
     ref = spec.get("loop_cte")
@@ -263,21 +263,21 @@ def run_config(spec: dict) -> dict:
         cte = np.sqrt(np.sum((np.asarray(first.s)[:k, :, :3] - traj[None]) ** 2, axis=-1))
         extra["loop_vs_auvjax_cte"] = float(np.max(np.abs(cte - loop[:k])))
     if spec.get("check_batch"):
-        # the check as the main job runs it: ``montecarlo.check_runs``, the QPs of CHECK_RUNS runs at a time
+        # the check as the main job runs it: ``mcstudy.check_runs``, the QPs of CHECK_RUNS runs at a time
         # rebuilt in one JAX call and checked by ``check.check_many`` (the whole batch in one call holds every
         # dense [C; I] of the batch at once and spends its time touching fresh memory: docs/performance.md)
         k = min(spec["check_batch"], batches[0][1])
-        n_piece = min(k, montecarlo.CHECK_RUNS)
+        n_piece = min(k, mcstudy.CHECK_RUNS)
         t0 = time.perf_counter()
         jax.block_until_ready(closedloop.qp_data_from_states(sim, first.s[:n_piece], first.v[:n_piece]))
         build_compile_s = time.perf_counter() - t0  # compiles the piece's shape
         t0 = time.perf_counter()
-        for lo in range(0, k, montecarlo.CHECK_RUNS):
-            hi = min(k, lo + montecarlo.CHECK_RUNS)
+        for lo in range(0, k, mcstudy.CHECK_RUNS):
+            hi = min(k, lo + mcstudy.CHECK_RUNS)
             jax.block_until_ready(closedloop.qp_data_from_states(sim, first.s[lo:hi], first.v[lo:hi]))
         t_build = time.perf_counter() - t0  # the rebuild alone, for the breakdown
         t0 = time.perf_counter()
-        err_all = montecarlo.check_runs(sim, first, range(k))
+        err_all = mcstudy.check_runs(sim, first, range(k))
         t_all = time.perf_counter() - t0
         extra["check"] = dict(seeds=k, qps=k * sim.steps, wall_s=t_all, build_s=t_build,
                               build_compile_s=build_compile_s, qps_per_s=k * sim.steps / t_all,
@@ -437,7 +437,7 @@ def check_rates(n_seeds, steps, qp_iters, repeats):
     import jax.numpy as jnp
     import numpy as np
 
-    from auvjax import check, closedloop, disturbances, montecarlo
+    from auvjax import check, closedloop, disturbances, mcstudy, montecarlo
 
     sim = _sim("dynamic", "float64", steps, qp_iters)
     cfg = montecarlo.MCConfig(sim=sim, vector_width=min(16, n_seeds), param_error=(("X_vx", 0.0),))
@@ -456,7 +456,7 @@ def check_rates(n_seeds, steps, qp_iters, repeats):
 
     ways = {"new ProxSuite object per QP": per_qp_object,
             "check_many": lambda: check.check_many(qps, x, relaxed, sim.qp.penalty),
-            "check_runs (rebuild included)": lambda: montecarlo.check_runs(sim, res, range(n_seeds))}
+            "check_runs (rebuild included)": lambda: mcstudy.check_runs(sim, res, range(n_seeds))}
     ways["check_runs (rebuild included)"]()  # compiles the rebuild
     walls = {k: [] for k in ways}
     for _ in range(repeats):

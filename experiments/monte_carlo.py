@@ -115,7 +115,7 @@ def main(argv=None):
     jax = start_jax(args)
     from tqdm import tqdm
 
-    from auvjax import check, disturbances, io, montecarlo, runstore
+    from auvjax import check, disturbances, io, mcstudy, montecarlo, runstore
     sim, vehicle = cli.study_config(args)
     cfg = montecarlo.MCConfig(sim=sim, param_error=perr, vector_width=cli.vector_width(args.vector_width),
                               loss_threshold_m=args.loss_threshold, vehicle=vehicle,
@@ -130,16 +130,16 @@ def main(argv=None):
     bar = tqdm(total=args.seeds if args.num_processes == 1 else None, unit="seed", disable=args.quiet or not lead,
                desc="seeds", smoothing=0.1)
     t0 = time.time()
-    st = montecarlo.run_study(cfg, dist, key, args.seed_start, args.seeds, args.batch_size, n_check, store,
+    st = mcstudy.run_study(cfg, dist, key, args.seed_start, args.seeds, args.batch_size, n_check, store,
                               saved=store.completed() if out_state.resume else (), process_id=args.process_id,
                               num_processes=args.num_processes, progress=bar.update)
     bar.close()
     if not lead:
         return 0
     wall = time.time() - t0
-    per_seed = montecarlo.seed_table(st.batches, [n for n, _ in perr])
-    summary = montecarlo.summary_table(per_seed)
-    qp_check = montecarlo.check_summary(st.batches, check.TOLERANCE[args.dtype])
+    per_seed = mcstudy.seed_table(st.batches, [n for n, _ in perr])
+    summary = mcstudy.summary_table(per_seed)
+    qp_check = mcstudy.check_summary(st.batches, check.TOLERANCE[args.dtype])
     config = dict(options=options, param_error=dict(perr), vehicle=vehicle._asdict(), **cli.provenance(commit),
                   n_local_devices=len(jax.local_devices()), vector_width=cfg.vector_width, wall_s=wall,
                   first_batch_s_incl_compile=st.first_batch_s, seeds_per_s=args.seeds / wall,
@@ -147,7 +147,7 @@ def main(argv=None):
                   n_lost=int(per_seed.lost.sum()), qp_check=qp_check, ci_method=CI_METHOD)
     io.write_csv(per_seed, os.path.join(args.out, "per_seed.csv"))
     io.write_csv(summary, os.path.join(args.out, "summary.csv"))
-    cte_time = montecarlo.cte_time_table(st.batches, sim.mpc.T) if (~per_seed.lost).any() else None
+    cte_time = mcstudy.cte_time_table(st.batches, sim.mpc.T) if (~per_seed.lost).any() else None
     if cte_time is not None:
         io.write_csv(cte_time, os.path.join(args.out, "cte_time.csv"))
     io.write_json(config, os.path.join(args.out, "config.json"))

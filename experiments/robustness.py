@@ -134,9 +134,11 @@ def validate(a):
 def sim_config(a, controller):
     """(SimConfig, vehicle) of one controller; a run stops once lost (SimConfig.stop_lost_m): its loss and
     time to loss are the full run's."""
+    from auvjax import controllers
+
+    law = controllers.named(controller, inner_gain=a.inner_gain, q_att=a.q_att, q_rate=a.q_rate, obs_gain=a.obs_gain)
     return cli.study_config(a, stop_lost_m=0.0 if a.mechanism_only or a.timing_only else a.loss_threshold,
-                            qp_structure=not a.dense_qp, controller=controller, inner_gain=a.inner_gain,
-                            q_att=a.q_att, q_rate=a.q_rate, obs_gain=a.obs_gain)
+                            qp_structure=not a.dense_qp, controller=law)
 
 
 def mechanism(a, controllers):

@@ -69,6 +69,10 @@ def _common(p, cmd):
     cli.add_devices_option(p)
     p.add_argument("--out", default=os.path.join("results", "sensitivity"),
                    help="output folder (the three subcommands write different files into it)")
+    p.add_argument("--resume", action="store_true",
+                   help=f"continue the killed {cmd} run in --out from its saved batches (same options only; in "
+                        f"<out>/{cmd}_run/ while the run lasts" + (", the AD gradient computed again" if cmd == "grad"
+                                                                   else "") + "); starts it if there is none")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -140,6 +144,7 @@ def validate(p, a):
             cli.number("--fd-step", a.fd_step, 0.0, 0.5, lo_open=True)
             cli.number("--fd-step-coarse", a.fd_step_coarse, 0.0, 0.5)
         cli.check_out(a.out, f"sensitivity {a.cmd}", cli.options(a))
+        cli.check_out(run_dir(a), f"sensitivity {a.cmd}", cli.options(a), overwrite=not a.resume, resume=a.resume)
         from auvjax import sensitivity  # JAX: only for the checks that need its tables
 
         try:
@@ -149,6 +154,11 @@ def validate(p, a):
         if a.cmd == "sobol" and len(prm) < 2:
             raise cli.UsageError(f"--params: Sobol indices need at least 2 factors, got {a.params!r}")
     return prm
+
+
+def run_dir(a) -> str:
+    """The run store of a design while it runs (``--resume``): <out>/<cmd>_run/ (run.json, batches/)."""
+    return os.path.join(a.out, f"{a.cmd}_run")
 
 
 def main(argv=None):
@@ -165,7 +175,7 @@ def main(argv=None):
     import numpy as np
     from tqdm import tqdm
 
-    from auvjax import disturbances, io, montecarlo
+    from auvjax import disturbances, io, montecarlo, runstore
     from auvjax import sensitivity as sens
 
     # oat, sobol: skip the rest of a lost run (its J is the threshold)
@@ -180,17 +190,23 @@ def main(argv=None):
              "grad": 2 * len(names) * (1 + (args.fd_step_coarse > 0)) if args.cmd == "grad" else 0}[args.cmd]
     bar = tqdm(total=total * args.seeds, unit="run", disable=args.quiet, desc=args.cmd, smoothing=0.1)
     timer = sens.Timer(bar)
+    store = runstore.RunStore.open(run_dir(args), f"sensitivity {args.cmd}", cli.options(args), resume=args.resume)
+    saved = store.completed() if args.resume else ()
+    if args.resume:
+        print(f"--resume: {len(saved)} saved batches in {run_dir(args)}" if saved else
+              f"--resume: no saved batches in {run_dir(args)}, starting the run", file=sys.stderr)
+    kw = dict(timer=timer, store=store, saved=saved)
     t0 = time.time()
     if args.cmd == "oat":
-        d = sens.run_oat(cfg, dist, key, seeds, prm, args.range, args.points, args.batch_size, timer=timer)
+        d = sens.run_oat(cfg, dist, key, seeds, prm, args.range, args.points, args.batch_size, **kw)
     elif args.cmd == "sobol":
         d = sens.run_sobol(cfg, dist, key, seeds, names, args.bound, args.n_base, args.sample_seed,
-                           resamples=args.resamples, batch_size=args.batch_size, timer=timer)
+                           resamples=args.resamples, batch_size=args.batch_size, **kw)
     else:
         if not args.quiet:
             print(f"jax.jacfwd through the closed loop: {len(names)} tangents x {args.seeds} seeds ...",
                   file=sys.stderr)
-        d = sens.run_grad(cfg, dist, key, seeds, names, args.fd_step, args.fd_step_coarse, args.batch_size, timer=timer)
+        d = sens.run_grad(cfg, dist, key, seeds, names, args.fd_step, args.fd_step_coarse, args.batch_size, **kw)
     bar.close()
     wall = time.time() - t0
     print(d.text)
@@ -198,13 +214,12 @@ def main(argv=None):
     for name, table in d.tables.items():
         io.write_csv(table, os.path.join(args.out, name))
     if not args.no_figures:
-        from auvjax import plots
-
-        for name, fn, data in d.figures:
-            getattr(plots, fn)(data, os.path.join(args.out, name))
+        for name, draw in d.figures:
+            draw(os.path.join(args.out, name))
     io.write_json(dict(options=cli.options(args), **cli.provenance(commit), vehicle=vehicle._asdict(), wall_s=wall,
                        loss_threshold_m=sens.loss_threshold(cfg), output=sens.OUTPUT, **timer.report(), **d.extra),
                   os.path.join(args.out, f"{args.cmd}_config.json"))
+    store.finish(whole=True)
     report(args, timer.report(), wall, d.lost_fraction, sens.loss_threshold(cfg))
     return 0
 

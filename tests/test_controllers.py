@@ -11,6 +11,7 @@ import pytest
 from auvjax import (
     check,
     closedloop,
+    controllers,
     disturbances,
     inversion,
     metrics,
@@ -74,7 +75,7 @@ def test_paper_controller_is_the_core_loop_bit_for_bit(runs):
     the same bits over the perturbed plant's 140 steps, saturated and relaxed QPs included (the variants'
     code paths are inert). If closedloop.step's qp.solve call changes, change the reference's the same way."""
     cfg = cfg_of("paper")
-    assert closedloop.SimConfig().controller == "paper"
+    assert closedloop.SimConfig().controller == controllers.Paper()
     tr = runs["paper"]["heavy"]
     ref = jax.jit(_reference_loop, static_argnums=0)(cfg, HEAVY, FALCON, NONE, jax.random.key(0))
     for name, a, b in zip(("s", "v", "qp_x", "tau"), (tr.s, tr.v, tr.qp_x, tr.tau), ref):
@@ -200,11 +201,28 @@ def test_bad_controller_settings_are_clear_errors():
     with pytest.raises(ValueError, match="controller must be one of"):
         closedloop.SimConfig(controller="pid")
     with pytest.raises(ValueError, match="inner_gain must be in"):
-        closedloop.SimConfig(controller="innerloop", inner_gain=100.0)
+        closedloop.SimConfig(controller=controllers.InnerLoop(inner_gain=100.0))
     with pytest.raises(ValueError, match="needs inversion='stage'"):
         closedloop.SimConfig(controller="attitude", plant="dynamic", inversion="hold")
     with pytest.raises(ValueError, match="q_att and q_rate"):
-        dataclasses.replace(closedloop.SimConfig(), q_att=-1.0)
+        dataclasses.replace(closedloop.SimConfig(), controller=controllers.Attitude(q_att=-1.0))
+
+
+def test_a_controller_name_is_its_value_with_the_default_gains():
+    """SimConfig holds the controller value; a name stands for controllers.named(name); "hold" is Paper(hold=True)."""
+    for name in CONTROLLERS:
+        cfg = closedloop.SimConfig(controller=name)
+        assert cfg == closedloop.SimConfig(controller=controllers.named(name)) and cfg.controller.name == name
+        assert hash(cfg) == hash(closedloop.SimConfig(controller=controllers.named(name)))  # static under jit
+    assert closedloop.SimConfig(inversion="hold").controller == controllers.Paper(hold=True)
+    assert closedloop.SimConfig(controller=controllers.Paper(hold=True)).inversion == "hold"
+    dob = closedloop.SimConfig(controller=controllers.named("dob", inner_gain=8.0, obs_gain=3.0)).controller
+    assert (dob.inner_gain, dob.obs_gain) == (8.0, 3.0) and dob != controllers.Observed()
+    assert controllers.named("attitude", q_att=0.5).cost(closedloop.PAPER_MPC).q_att == 0.5
+    with pytest.raises(ValueError, match="obs_gain must be in"):
+        closedloop.SimConfig(controller=controllers.Observed(obs_gain=0.0))
+    with pytest.raises(ValueError, match="or a controllers value"):
+        closedloop.SimConfig(controller=3)
 
 
 def test_observer_estimates_and_rejects_a_planted_constant_force():

@@ -65,6 +65,6 @@ def test_configure_sets_the_points_fault_allocation_and_controller():
     c = faultstudy.configure(cfg, faultstudy.Point("bluerov2_heavy", "paper", "pinv", True, 5, 0.1), err)
     f = c.sim.actuators.fault
     assert (f.kind, f.index, f.aware) == ("thruster", 5, True)
-    assert c.sim.actuators.allocation == "pinv" and c.sim.controller == "paper" and c.param_error == err
+    assert c.sim.actuators.allocation == "pinv" and c.sim.controller.name == "paper" and c.param_error == err
     c0 = faultstudy.configure(cfg, faultstudy.Point("bluerov2_heavy", "dob", "qp", False, -1, 0.0), ())
     assert c0.sim.actuators.fault.kind == "none" and c0.param_error == ()

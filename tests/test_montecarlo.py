@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from auvjax import check, cli, closedloop, disturbances, montecarlo
+from auvjax import check, cli, closedloop, disturbances, mcstudy, metrics, montecarlo
 from auvjax.params import FALCON
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -115,26 +115,26 @@ def test_check_finds_a_planted_error():
 
 def test_check_runs_in_pieces_keeps_each_error_in_its_run(monkeypatch):
     # the check rebuilds and solves CHECK_RUNS runs at a time (memory); here 1, so runs 0 | 2
-    monkeypatch.setattr(montecarlo, "CHECK_RUNS", 1)
+    monkeypatch.setattr(mcstudy, "CHECK_RUNS", 1)
     res = jax.tree.map(np.asarray, montecarlo.run_batch(CFG, DIST, KEY, jnp.arange(3)))
     qp_x = res.qp_x.copy()
     qp_x[0, 1, 3] += 1e-3
     qp_x[2, 2, 0] += 2e-3
     qp_x[1, 0, 0] += 1.0  # run 1 is not asked for
-    err = montecarlo.check_runs(SIM, res._replace(qp_x=qp_x), [0, 2])
+    err = mcstudy.check_runs(SIM, res._replace(qp_x=qp_x), [0, 2])
     assert err.shape == (2, SIM.steps)
     # CFG's 20 % added-mass errors relax or leave unconverged QPs from step 3 on; steps 0-2 are exact.
     # (ProxSuite's answers to those ill-posed ones change with the calling thread, by up to 0.2.)
     assert [tuple(i) for i in np.argwhere(err[:, :3] > 1e-6)] == [(0, 1), (1, 2)]
     np.testing.assert_allclose([err[0, 1], err[1, 2]], [1e-3, 2e-3], rtol=1e-3)
     with concurrent.futures.ThreadPoolExecutor(1) as pool:  # monte_carlo.py checks in threads: the same errors
-        np.testing.assert_array_equal(pool.submit(montecarlo.check_runs, SIM, res._replace(qp_x=qp_x), [0, 2])
+        np.testing.assert_array_equal(pool.submit(mcstudy.check_runs, SIM, res._replace(qp_x=qp_x), [0, 2])
                                       .result()[:, :3], err[:, :3])
 
 
 def test_ci95_is_the_normal_interval():
     x = np.random.default_rng(0).normal(size=50)
-    lo, hi = montecarlo.ci95_mean(x)
+    lo, hi = metrics.ci95_mean(x)
     half = 1.959964 * np.std(x, ddof=1) / np.sqrt(50)
     np.testing.assert_allclose([lo, hi], [x.mean() - half, x.mean() + half])
 

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from auvjax import cli, closedloop, montecarlo, params, robustness
+from auvjax import cli, closedloop, mcstudy, montecarlo, params, robustness
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "experiments", "robustness.py")
@@ -61,10 +61,10 @@ def _per_seed(lost, cte_mean):
 
 
 def test_summary_excludes_lost_seeds_and_counts_them():
-    """summary.csv (montecarlo.summary_table): statistics over the seeds that kept the path, the lost
+    """summary.csv (mcstudy.summary_table): statistics over the seeds that kept the path, the lost
     ones counted beside every statistic (n_lost, lost_fraction) and in the row 'lost'."""
     cte = np.array([0.4, 0.5, 30.0, 0.6, 45.0])
-    summ = montecarlo.summary_table(_per_seed([False, False, True, False, True], cte)).set_index("metric")
+    summ = mcstudy.summary_table(_per_seed([False, False, True, False, True], cte)).set_index("metric")
     row = summ.loc["cte_mean_m"]
     assert row["n"] == 3
     np.testing.assert_allclose(row["mean"], 0.5)

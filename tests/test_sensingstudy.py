@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from auvjax import cli, closedloop, disturbances, montecarlo, runstore, sensing, sensingstudy
+from auvjax import cli, closedloop, disturbances, mcstudy, montecarlo, runstore, sensing, sensingstudy
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -68,8 +68,8 @@ def test_estimation_script_tiny(tmp_path):
                            steps=12, qp_iters=100)
     sim, vehicle = cli.study_config(a)
     cfg = montecarlo.MCConfig(sim=sim, vector_width=cli.vector_width(0), vehicle=vehicle)
-    st = montecarlo.run_study(cfg, disturbances.parse("random"), jax.random.key(0), 0, 2, 64, 0, runstore.NoStore())
-    direct = montecarlo.seed_table(st.batches, [])
+    st = mcstudy.run_study(cfg, disturbances.parse("random"), jax.random.key(0), 0, 2, 64, 0, runstore.NoStore())
+    direct = mcstudy.seed_table(st.batches, [])
     assert perfect.cte_mean_median_m == pytest.approx(float(np.median(direct.cte_mean_m)), rel=1e-12)
     assert perfect.lost_fraction == direct.lost.mean()
 

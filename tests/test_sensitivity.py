@@ -8,8 +8,10 @@ so the evaluation and the jacfwd program compile once each and the in-process CL
 import dataclasses
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +19,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from auvjax import closedloop, disturbances, montecarlo, params, sensitivity
+from auvjax import closedloop, disturbances, montecarlo, params, runstore, sensitivity
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 14  # statistics start after 5 s (step 11): 3 samples of the error, after 7 s of closed loop
@@ -172,6 +174,64 @@ def test_cli_end_to_end_writes_every_file_with_the_documented_columns(tmp_path):
     for png in ("oat_curves.png", "oat_tornado.png", "sobol.png", "gradients.png"):
         assert os.path.getsize(os.path.join(out, png)) > 1000, png
     assert not [p for p in os.listdir(out) if p.startswith(".")]  # no temporary files left
+
+
+def test_oat_killed_and_resumed_gives_identical_tables(tmp_path):
+    """The design through study.run_batches: an uninterrupted oat run; the same run SIGKILLed as soon as
+    its first batch file exists, refused a resume with other options, resumed: oat.csv and oat_tornado.csv
+    byte-identical, the run store removed. Every run a subprocess on one device with TINY's batch shape:
+    one compile, the others load it from the suite's JAX cache."""
+    args = ["oat", "--params", "Y_vy,damping,X_dvx", "--points", "11", "--seeds", "2", *TINY, "--cpu-devices", "1",
+            "--no-figures"]  # 66 runs: 7 batches of 10
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    script = os.path.join(ROOT, "experiments", "sensitivity.py")
+    r = subprocess.run([sys.executable, script, *args, "--out", str(full)], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    p = subprocess.Popen([sys.executable, script, *args, "--out", str(killed)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    first, t0 = killed / "oat_run" / "batches" / "batch_0.npz", time.time()
+    try:
+        while not first.exists():
+            assert p.poll() is None and time.time() - t0 < 600, "no batch saved"
+            time.sleep(0.01)
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.communicate()
+    saved = runstore.RunStore(str(killed / "oat_run")).completed()
+    assert not (killed / "oat.csv").exists() and 1 <= len(saved) < 7 and saved[0] == 0, saved
+
+    other = [a if a != "11" else "5" for a in args]
+    r = subprocess.run([sys.executable, script, *other, "--resume", "--out", str(killed)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "--resume: --out" in r.stderr and "--points 11 there, 5 here" in r.stderr, r.stderr
+    assert runstore.RunStore(str(killed / "oat_run")).completed() == saved
+
+    r = subprocess.run([sys.executable, script, *args, "--resume", "--out", str(killed)], capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert f"--resume: {len(saved)} saved batches" in r.stderr
+    for name in ("oat.csv", "oat_tornado.csv"):
+        assert (full / name).read_bytes() == (killed / name).read_bytes(), name
+    assert not (killed / "oat_run").exists() and not (full / "oat_run").exists()
+
+
+def test_a_saved_batch_of_other_design_points_is_computed_again(tmp_path):
+    """``evaluate`` loads a saved batch only if its seeds and scales are the design's: a store holding the
+    batches of other scales gives the design's own results (recomputed), not the stored ones."""
+    store = runstore.RunStore.open(str(tmp_path / "r"), "t", {})
+    seeds, ones = np.arange(1), np.ones((1, len(sensitivity.COEFFS)))
+    ref = sensitivity.evaluate(CFG, DIST, KEY, seeds, ones, BATCH, store=store)
+    assert store.completed() == [0]
+    again = sensitivity.evaluate(CFG, DIST, KEY, seeds, ones, BATCH, store=store, saved=[0])
+    assert all(np.array_equal(a, b) for a, b in zip(ref, again))
+    planted = sensitivity.load_batch(store.load(0))
+    store.save(0, planted._replace(stats=planted.stats._replace(cte_mean=planted.stats.cte_mean + 1.0)))
+    loaded = sensitivity.evaluate(CFG, DIST, KEY, seeds, ones, BATCH, store=store, saved=[0])
+    np.testing.assert_array_equal(loaded.cte_mean, ref.cte_mean + 1.0)  # the saved batch was used
+    other = sensitivity.evaluate(CFG, DIST, KEY, seeds, 1.1 * ones, BATCH, store=store, saved=[0])
+    assert not np.array_equal(other.cte_mean, loaded.cte_mean)  # other scales: computed, not loaded
+    assert np.array_equal(sensitivity.load_batch(store.load(0)).scales, 1.1 * ones)
 
 
 @pytest.mark.parametrize("args, needle", [
