@@ -772,7 +772,21 @@ def provenance(commit: str | None = None) -> dict:
     return dict(git_commit=commit, git_clean=_CLEAN_AT[commit] if commit in _CLEAN_AT else git_clean(),
                 versions=dict(python=platform.python_version(), jax=jax.__version__,
                               **{n: ver(n) for n in ("numpy", "proxsuite", "pandas", "SALib")}),
-                device=str(jax.devices()[0]), machine=f"{platform.machine()}, {os.cpu_count()} CPUs")
+                device=str(jax.devices()[0]), machine=f"{platform.machine()}, {os.cpu_count()} CPUs", cpu=cpu_model())
+
+
+def cpu_model() -> str:
+    """The CPU's model name and its widest vector extension (Linux ``/proc/cpuinfo``; "unknown" elsewhere):
+    ProxSuite's last bits, and on an ill-conditioned QP its answer, can depend on them."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            info = fh.read()
+    except OSError:
+        return "unknown"
+    name = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "unknown")
+    flags = set(next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []))
+    simd = next((s for s in ("avx512f", "avx2", "avx", "sse4_2") if s in flags), None)
+    return f"{name} ({simd})" if simd else name
 
 
 def git_clean(folder: str | None = None) -> bool | None:
