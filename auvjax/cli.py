@@ -776,8 +776,8 @@ def provenance(commit: str | None = None) -> dict:
 
 
 def cpu_model() -> str:
-    """The CPU's model name and its widest vector extension (Linux ``/proc/cpuinfo``; "unknown" elsewhere):
-    ProxSuite's last bits, and on an ill-conditioned QP its answer, can depend on them."""
+    """The CPU's model name and its widest vector extension (Linux ``/proc/cpuinfo``; "unknown" elsewhere),
+    recorded beside the machine: compiled code and the reference solver's SIMD paths are the CPU's."""
     try:
         with open("/proc/cpuinfo") as fh:
             info = fh.read()
