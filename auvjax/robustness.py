@@ -85,10 +85,6 @@ MARGIN_COLUMNS = ("controller", "group", "error", "n_seeds", "lost_fraction", "l
                   "time_to_loss_median_s", "cte_mean_median_m")
 
 
-PER_SEED = ("seed", "lost", "time_to_loss", "cte_mean", "cte_max", "relaxed_steps", "not_converged_steps",
-            "diverged")
-
-
 class MarginBatch(NamedTuple):
     """One batch of a margin point: the seeds' statistics (``PER_SEED``) and the ProxSuite check errors."""
 
@@ -102,6 +98,9 @@ class MarginBatch(NamedTuple):
     diverged: np.ndarray
     check_err: np.ndarray  # err_inf of every MPC QP of the checked seeds, flat
     alloc_check_err: np.ndarray  # the allocation QPs' (thrusters with allocation "qp"), flat
+
+
+PER_SEED = MarginBatch._fields[:-2]  # the per-seed statistics: seed, then SeedResult fields of the same name
 
 
 SEED_COLUMNS = ("controller", "group", "error", "seed", "lost", "time_to_loss_s", "cte_mean_m", "cte_max_m",

@@ -17,6 +17,7 @@ import jax
 import numpy as np
 import pandas as pd
 import pytest
+from kill import kill_at_first_batch
 from lanes import SIM, engine_lanes
 
 from auvjax import check, cli, closedloop, disturbances, io, montecarlo, runstore, trajectories
@@ -286,7 +287,7 @@ def test_sigkill_during_writes_leaves_a_complete_file(tmp_path):
     complete (one of the two contents written), a stale temporary file at most, which
     ``remove_stale_temps`` clears."""
     target = tmp_path / "big.json"
-    code = (f"import sys; sys.path.insert(0, {ROOT!r}); from auvjax import io\n"
+    code = ("from auvjax import io\n"
             "a = {'v': list(range(200000)), 'k': 'a'}; b = {'v': list(range(200000)), 'k': 'b'}\n"
             "i = 0\nwhile True:\n    io.write_json(a if i % 2 else b, " + repr(str(target)) + ")\n    i += 1\n")
     p = subprocess.Popen([sys.executable, "-c", code])
@@ -365,14 +366,7 @@ def test_kill_and_resume_gives_identical_tables(tmp_path):
 
     t0 = time.time()
     p = _mc(TINY, killed, env)
-    first = killed / "batches" / "batch_0.npz"
-    try:
-        while not first.exists():
-            assert p.poll() is None and time.time() - t0 < 600, "no batch saved"
-            time.sleep(0.01)
-    finally:
-        p.send_signal(signal.SIGKILL)
-        p.communicate()
+    kill_at_first_batch(p, killed / "batches" / "batch_0.npz")
     t_kill = time.time() - t0
     saved = runstore.RunStore(str(killed)).completed()
     assert not (killed / "per_seed.csv").exists() and 1 <= len(saved) < 24, saved

@@ -8,16 +8,15 @@ so the evaluation and the jacfwd program compile once each and the in-process CL
 import dataclasses
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
+from kill import kill_at_first_batch
 
 from auvjax import closedloop, disturbances, montecarlo, params, runstore, sensitivity
 
@@ -190,14 +189,7 @@ def test_oat_killed_and_resumed_gives_identical_tables(tmp_path):
     assert r.returncode == 0, r.stderr
     p = subprocess.Popen([sys.executable, script, *args, "--out", str(killed)], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
-    first, t0 = killed / "oat_run" / "batches" / "batch_0.npz", time.time()
-    try:
-        while not first.exists():
-            assert p.poll() is None and time.time() - t0 < 600, "no batch saved"
-            time.sleep(0.01)
-    finally:
-        p.send_signal(signal.SIGKILL)
-        p.communicate()
+    kill_at_first_batch(p, killed / "oat_run" / "batches" / "batch_0.npz")
     saved = runstore.RunStore(str(killed / "oat_run")).completed()
     assert not (killed / "oat.csv").exists() and 1 <= len(saved) < 7 and saved[0] == 0, saved
 
