@@ -265,7 +265,6 @@ def auv_run(key):
 
 
 auv_batch = jax.jit(jax.vmap(auv_run))
-auv_one = jax.jit(auv_run)
 
 
 def keys_of(seeds):
@@ -288,9 +287,10 @@ def test_auv_filter_consistent_on_its_own_model(auv_nees):
     assert (eig > 0).all()  # P positive definite after 200 ticks in every run
 
 
-def test_vmap_over_seeds_equals_one_by_one(auv_nees):
-    seeds = np.array([7, 30])
+def test_a_seeds_run_depends_only_on_its_key(auv_nees):
+    """The 48 seeds again in reverse order through the same program: each seed's NEES and final P are
+    those of its first run, bit for bit (keys folded per seed, nothing read from the lane)."""
     n, eig = auv_nees
-    for seed in seeds:
-        one = auv_one(keys_of([seed])[0])
-        np.testing.assert_allclose(np.asarray(one[0]), n[seed], rtol=1e-9)
+    n_rev, eig_rev = jax.tree.map(np.asarray, auv_batch(keys_of(np.arange(48)[::-1])))
+    np.testing.assert_array_equal(n_rev[::-1], n)
+    np.testing.assert_array_equal(eig_rev[::-1], eig)

@@ -43,27 +43,31 @@ def test_perfect_sensing_is_todays_loop():
 
 @pytest.fixture(scope="module")
 def sensed_runs():
+    """Seeds 0 and 1 in one batch and the same program on the batch reversed: one compile."""
     keys = jax.vmap(lambda i: montecarlo.seed_keys(jax.random.key(0), i).disturbance)(np.arange(2))
-    batched = jax.jit(jax.vmap(lambda k: closedloop.simulate_traced(SENSED, FALCON, FALCON, DIST, k)))(keys)
-    single = [closedloop.simulate(SENSED, FALCON, FALCON, DIST, keys[i]) for i in range(2)]
-    return batched, single
+    run = jax.jit(jax.vmap(lambda k: closedloop.simulate_traced(SENSED, FALCON, FALCON, DIST, k)))
+    batched, swapped = run(keys), run(keys[::-1])
+    single = [jax.tree.map(lambda a, i=i: np.asarray(a[i]), batched) for i in range(2)]
+    return batched, swapped, single
 
 
-def test_sensed_vmap_equals_one_by_one(sensed_runs):
-    """A seed's sensed run does not depend on the batch it runs in (keys folded from the run's key).
-    Tolerance: vmap and the single program may fuse differently, so rounding, not bits (1e-9)."""
-    batched, single = sensed_runs
-    for i, tr in enumerate(single):
-        for x, y in zip(jax.tree.leaves(tr), jax.tree.leaves(jax.tree.map(lambda a: a[i], batched))):
-            np.testing.assert_allclose(np.asarray(y, float), np.asarray(x, float), rtol=1e-9, atol=1e-9)
+def test_sensed_lane_depends_only_on_its_key(sensed_runs):
+    """A seed's sensed run does not depend on its lane or its neighbour (the sensors' and the filter's
+    keys are folded from the run's key): seed i's lane of the batch equals, bit for bit, its lane of the
+    reversed batch."""
+    batched, swapped, _ = sensed_runs
+    for i in range(2):
+        for x, y in zip(jax.tree.leaves(jax.tree.map(lambda a: a[i], batched)),
+                        jax.tree.leaves(jax.tree.map(lambda a: a[1 - i], swapped))):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # the two seeds draw different sensor noise
-    assert not np.allclose(np.asarray(single[0].est.nees), np.asarray(single[1].est.nees))
+    assert not np.allclose(np.asarray(batched.est.nees[0]), np.asarray(batched.est.nees[1]))
 
 
 def test_sensed_estimate_is_close(sensed_runs):
     """Nominal model, default sensors, 1.5 s: the estimate is finite and near the truth. Bounds: a few of
     the filter's own sigmas (P0: 0.5 m, 0.05 rad, 0.05 m/s; the fix is 0.1 m at 1 Hz, the DVL 0.02 m/s)."""
-    _, single = sensed_runs
+    _, _, single = sensed_runs
     for tr in single:
         e = tr.est
         for f in ("err_pos", "err_att", "err_vel", "err_rate", "nees"):
