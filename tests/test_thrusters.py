@@ -366,10 +366,11 @@ def _simulate(key):
 
 @pytest.fixture(scope="module")
 def random_runs():
-    """(one-by-one traces, the same seeds' traces under one vmap)."""
-    one = [closedloop.simulate(SIM_RANDOM, BLUE_P, BLUE_P, DIST, k) for k in SEED_KEYS]
-    batched = jax.jit(jax.vmap(_simulate))(SEED_KEYS)
-    return one, batched
+    """(each seed's trace, the traces of the batch reversed): one program, run twice."""
+    run = jax.jit(jax.vmap(_simulate))
+    batched, swapped = run(SEED_KEYS), run(SEED_KEYS[::-1])
+    one = [jax.tree.map(lambda a, i=i: np.asarray(a[i]), batched) for i in range(len(SEED_KEYS))]
+    return one, swapped
 
 
 def _sample_times(tr):
@@ -402,25 +403,16 @@ def test_closed_loop_records_each_seeds_fault_and_aware_allocation_drops_it(rand
     assert np.any(np.abs(np.asarray(tr.act.period.alloc.x)[..., i][_sample_times(tr) < t_f]) > 1.0)  # used before
 
 
-def test_vmap_over_seeds_equals_one_by_one(random_runs):
-    """The same seeds one at a time and under one vmap: every Trace field to 1e-12 relative to its scale, flags
-    and indices equal; the allocated forces to 1e-9 N. Those are ADMM iterates accepted at the allocation QP's
-    tolerance (1e-8), and the batched solver's linear algebra rounds differently (about 1e-10 N seen)."""
-    one, batched = random_runs
+def test_a_seeds_run_depends_only_on_its_key(random_runs):
+    """The seeds under one vmap and the same program on the batch reversed: every Trace field of a seed,
+    bit for bit, whatever its lane and neighbours (its fault, disturbance and allocation drawn from its key)."""
+    one, swapped = random_runs
+    n = len(one)
     for i, tr in enumerate(one):
-        got = jax.tree.map(lambda a: a[i], batched)
+        got = jax.tree.map(lambda a: a[n - 1 - i], swapped)
         paths = jax.tree_util.tree_flatten_with_path(tr)[0]
         for (path, a), b in zip(paths, jax.tree.leaves(got)):
-            a, b, name = np.asarray(a), np.asarray(b), jax.tree_util.keystr(path)
-            if a.dtype.kind in "biu":
-                np.testing.assert_array_equal(a, b, err_msg=name)
-            elif name.endswith(".alloc.x"):
-                np.testing.assert_allclose(b, a, rtol=0, atol=1e-9, err_msg=name)
-            else:
-                fin = np.isfinite(a)
-                np.testing.assert_array_equal(fin, np.isfinite(b), err_msg=name)
-                scale = max(1.0, float(np.max(np.abs(a[fin]), initial=0.0)))
-                np.testing.assert_allclose(b[fin], a[fin], rtol=0, atol=1e-12 * scale, err_msg=name)
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path))
 
 
 # --- 6. ideal actuators, and perfect thrusters against them ---------------------------------------------------------
