@@ -41,7 +41,8 @@ the option's name):
 - ``add_study_options(parser, names, **defaults)``, ``check_study_options(args)``, ``study_config(args)``:
   the options the experiments share (``STUDY_OPTIONS``: seeds, base seed, trajectory or waypoint file,
   disturbance, plant, controller, vehicle file, loss threshold, dtype, QP iterations, steps), declared,
-  checked and turned into ``(SimConfig, VehicleParams)`` in one place; ``ArgumentParser`` reads ``--config``
+  checked and turned into ``(SimConfig, VehicleParams)`` in one place (by ``studyconfig.sim_config``,
+  from the plain values); ``ArgumentParser`` reads ``--config``
 - ``options(args, exclude=OUTPUT_ONLY) -> dict``: the options that define a run (everything but
   where and how outputs are shown: --out, --quiet, --overwrite, --resume, --no-figures,
   --save-traces, and the process layout --coordinator, --num-processes, --process-id, --cpu-devices);
@@ -61,7 +62,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import functools
 import json
 import math
 import os
@@ -369,31 +369,22 @@ def _float(option: str, text: str) -> float:
 
 
 def _thruster_table(path: str):
-    from auvjax import thrusters
+    from auvjax import studyconfig
 
     try:
-        layout = thrusters.read_thrusters(path)
+        return studyconfig.thruster_layout(path)
     except params.VehicleFileError as e:
         raise UsageError(f"--vehicle: {e}") from None
-    if layout is None:
-        raise UsageError(f"--actuators thrusters: {os.path.basename(path)} has no [thrusters] table "
-                         f"(docs/thrusters.md)")
-    return layout
+    except studyconfig.NoThrusters as e:
+        raise UsageError(f"--actuators thrusters: {e}") from None
 
 
 def time_scale(a) -> float:
-    """The trajectory's speed factor of checked options: the number, or the vehicle's feasible one. Imports JAX."""
-    if getattr(a, "time_scale", "1") != "feasible":
-        return float(getattr(a, "time_scale", "1"))
-    return _feasible(getattr(a, "vehicle", "falcon"), getattr(a, "trajectory", "raster"))
+    """The trajectory's speed factor of checked options (``studyconfig.scale_of``). Imports JAX."""
+    from auvjax import studyconfig
 
-
-@functools.cache
-def _feasible(vehicle_path: str, trajectory_name: str) -> float:
-    from auvjax import thrusters, trajectories
-
-    return thrusters.feasible_time_scale(params.load_vehicle(vehicle_path), thrusters.read_thrusters(vehicle_path),
-                                         trajectories.get(trajectory_name))
+    return studyconfig.scale_of(getattr(a, "vehicle", "falcon"), getattr(a, "trajectory", "raster"),
+                                getattr(a, "time_scale", "1"))
 
 
 def loss_after_s(a) -> float:
@@ -420,52 +411,28 @@ def check_sensors(a) -> None:
 
 def sensor_config(a):
     """The ``sensors.SensorConfig`` of ``--sensors`` (None: perfect sensing). Imports JAX."""
-    from auvjax import sensors
+    from auvjax import sensors, studyconfig
 
     try:
-        cfg = sensors.load_sensors(getattr(a, "sensors", "perfect"))
+        return studyconfig.sensor_config(getattr(a, "sensors", "perfect"))
     except sensors.SensorFileError as e:
         raise UsageError(f"--sensors: {e}") from None
-    return None if cfg.perfect else cfg
 
 
 def study_config(a, **overrides):
-    """(``closedloop.SimConfig``, ``VehicleParams``) of checked shared options: the trajectory (built-in
-    or waypoint file), plant, controller, dtype, steps, QP iterations, and the vehicle's coefficients
-    and [mpc] settings. ``overrides`` are further ``SimConfig`` fields. Imports JAX."""
-    from auvjax import actuators, closedloop, trajectories
+    """(``closedloop.SimConfig``, ``VehicleParams``) of checked shared options, built by
+    ``studyconfig.sim_config`` from those the script has; ``overrides`` are further ``SimConfig``
+    fields (or option values). Imports JAX."""
+    from auvjax import studyconfig
 
-    p, mpc = params.read_vehicle(getattr(a, "vehicle", "falcon"))
-    kw = dict(mpc=mpc, dtype=a.dtype, n_steps=a.steps, qp=closedloop.MPC_QP._replace(iters=a.qp_iters))
-    for n in ("plant", "controller"):
-        if hasattr(a, n):
-            kw[n] = getattr(a, n)
-    if hasattr(a, "trajectory"):
-        kw["trajectory"] = trajectories.get(a.trajectory)
-    thrust = getattr(a, "actuators", "ideal") == "thrusters"
-    if thrust or getattr(a, "time_scale", "1") != "1":  # ideal at "1": the unwrapped path, rows unchanged
-        kw["trajectory"] = trajectories.time_scaled(kw.get("trajectory", trajectories.RASTER), time_scale(a))
-    if thrust:
-        kw["actuators"] = actuators_of(a, p)
-        kw["mpc"] = actuators.top_speed_mpc(kw["actuators"], p, kw["mpc"])
-    if getattr(a, "sensors", "perfect") != "perfect":
-        kw["sensing"] = sensor_config(a)
-        k = getattr(a, "filter_angular_noise", 1.0)
-        if k != 1.0:  # 1: the default tuning, unchanged
-            from auvjax import estimator
-
-            kw["est_noise"] = estimator.angular_noise(estimator.ProcessNoise(), k)
-    kw.update(overrides)
-    return closedloop.SimConfig(**kw), p
+    have = {n: getattr(a, n) for n in STUDY_CONFIG_OPTIONS if hasattr(a, n)}
+    return studyconfig.sim_config(**{**have, **overrides})
 
 
-def actuators_of(a, p):
-    """The ``actuators.Actuators`` of checked hardware options (the vehicle's [thrusters] table)."""
-    from auvjax import actuators, thrusters
-
-    kind, idx, t = thrusters.parse_fault(a.thruster_fault)
-    fault = thrusters.FaultSpec(kind=kind, index=idx, t=t, mode=a.fault_mode, aware=a.fault_aware == "yes")
-    return actuators.Actuators(_thruster_table(getattr(a, "vehicle", "falcon")), allocation=a.allocation, fault=fault)
+# the options ``studyconfig.sim_config`` takes (each its keyword of the same name)
+STUDY_CONFIG_OPTIONS = ("vehicle", "trajectory", "plant", "controller", "dtype", "steps", "qp_iters", "actuators",
+                        "allocation", "thruster_fault", "fault_mode", "fault_aware", "time_scale", "sensors",
+                        "filter_angular_noise")
 
 
 def vehicle(path: str, option: str = "--vehicle") -> str:

@@ -136,3 +136,36 @@ def test_study_file_values_are_checked_against_an_options_choices(tmp_path, caps
         reproduce_paper.parse_args(["--config", str(study), "--out", str(tmp_path / "never")])
     assert e.value.code == 2 and "--check must be one of all, none, got 'some'" in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+def test_a_study_config_is_built_by_the_library_from_plain_values(tmp_path):
+    """``studyconfig.sim_config`` builds what a script's parsed options give (``cli.study_config`` only
+    gathers them): the paper's loop by default; thrusters on the BlueROV2 Heavy with its own table, its
+    feasible time scale and the MPC at the thrusters' top speed; a vehicle without a [thrusters] table
+    refused with a ValueError that names it."""
+    import argparse
+
+    from auvjax import actuators, closedloop, params, studyconfig, thrusters, trajectories
+
+    sim, p = studyconfig.sim_config()
+    assert p == params.FALCON and sim == closedloop.SimConfig(mpc=sim.mpc)
+    assert sim.mpc == params.read_vehicle("falcon")[1]
+    blue = os.path.join(params.VEHICLES_DIR, "bluerov2_heavy.toml")
+    opts = dict(vehicle=blue, plant="dynamic", actuators="thrusters", time_scale="feasible", thruster_fault="random",
+                fault_aware="yes", controller="dob", steps=12)
+    sim, p = studyconfig.sim_config(**opts)
+    layout = thrusters.read_thrusters(blue)
+    scale = thrusters.feasible_time_scale(p, layout, trajectories.RASTER)
+    assert sim.actuators.layout == layout and sim.actuators.fault.aware and sim.actuators.fault.kind == "random"
+    assert sim.trajectory == trajectories.time_scaled(trajectories.RASTER, scale) and 0.0 < scale < 1.0
+    assert sim.mpc == actuators.top_speed_mpc(sim.actuators, p, params.read_vehicle(blue)[1])
+    assert sim.steps == 12 and sim.controller.name == "dob"
+    a = argparse.Namespace(**opts, dtype="float64", qp_iters=100, seeds=3)  # seeds: not a config option
+    assert cli.study_config(a) == (sim, p)
+
+    bare = tmp_path / "v.toml"
+    with open(blue) as f:
+        text = f.read()
+    bare.write_text(text[:text.index("[thrusters]")])
+    with pytest.raises(studyconfig.NoThrusters, match=r"v\.toml has no \[thrusters\] table"):
+        studyconfig.sim_config(vehicle=str(bare), actuators="thrusters")
