@@ -421,12 +421,13 @@ def closed_loop_evaluator(cfg, dist, base_key, seeds, coeffs, batch_size=None, o
         for reading, not for indices.
     """
     threshold = loss_threshold(cfg)
-    runs_before = [0]  # runs of the earlier calls: this call's first run-store key
+    runs_before = 0  # runs of the earlier calls: this call's first run-store key
 
     def evaluator(x):
+        nonlocal runs_before
         r = evaluate(cfg, dist, base_key, seeds, full_scales(coeffs, x), batch_size, on_batch, store=store,
-                     saved=saved, key_offset=runs_before[0])
-        runs_before[0] += x.shape[0] * len(seeds)
+                     saved=saved, key_offset=runs_before)
+        runs_before += x.shape[0] * len(seeds)
         s = summarise(r, threshold)
         return {"y": s.log_J.to_numpy(), "lost_fraction": s.lost_fraction.to_numpy(),
                 "cte_mean_tracked": s.cte_mean_mean.to_numpy()}
