@@ -28,9 +28,10 @@ the QP, the plants and the inversion together.
 - Disturbance: the inertial velocity d(k) per period is *input data* (``disturbance_series``
   takes it from ``auvjax.disturbances.velocity`` for a seed so both loops see the same numbers).
 
-By convention only ``check.py`` imports ProxSuite; this module is the second allowed place,
-because it *is* the ProxSuite loop. It imports no JAX (``disturbance_series`` imports JAX
-lazily to produce the input data; the loop itself never touches it). float64 only.
+It takes ProxSuite from ``check.py`` (its generic build), as the studies' check does; the benchmark's
+timed loop imports the fastest build first (``experiments/benchmark.py``). It imports no JAX
+(``disturbance_series`` imports JAX lazily to produce the input data; the loop itself never touches
+it). float64 only.
 """
 
 from __future__ import annotations
@@ -38,8 +39,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-import proxsuite
 
+from auvjax.check import proxsuite
 from auvjax.params import FALCON, PAPER_MPC, MPCConfig, VehicleParams
 
 BIG = 1e20  # ProxSuite's stand-in for an infinite bound

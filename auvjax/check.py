@@ -1,6 +1,7 @@
 """ProxSuite reference solutions for the QPs the JAX solver was given.
 
-The only module that imports proxsuite; NumPy float64 in, never called inside ``jit``.
+The module that loads proxsuite (its generic build, ``_import_generic_proxsuite``); NumPy float64 in,
+never called inside ``jit``.
 For a QP the JAX solver solved with hard rows (not relaxed) the reference is the hard
 QP; for one it relaxed, the same exact-penalty problem written with explicit slacks s:
 min 1/2 x'Hx + f'x + penalty 1's  s.t.  Cx - s <= u, Cx + s >= l, s >= 0, lb <= x <= ub.
@@ -21,10 +22,32 @@ failed warm solve falls back to a cold, scaled one. ProxSuite's quirks relied on
 
 from __future__ import annotations
 
+import sys
+import types
 from typing import NamedTuple
 
 import numpy as np
-import proxsuite
+
+
+def _import_generic_proxsuite():
+    """ProxSuite's generic build (no AVX2, no AVX-512). The package picks a SIMD build at import; the
+    AVX2 build's last bits vary from call to call with the alignment of its own buffers, and ill-conditioned
+    QPs grow them into different check values (docs/verification.md). The generic build gives the same
+    answer on every call, by one code path on any x86 CPU; its iterations are slower, its certificates as fast
+    (docs/verification.md). A process holds one build: where proxsuite was imported before this module,
+    that build stays (``BUILD`` names it), as in the benchmark's timed loop, which takes the fastest."""
+    if "proxsuite" not in sys.modules:
+        sys.modules["proxsuite.instructionset"] = types.SimpleNamespace(has_AVX2=lambda: False,
+                                                                        has_AVX512F=lambda: False)
+        try:
+            import proxsuite  # noqa: F401
+        finally:
+            del sys.modules["proxsuite.instructionset"]
+    return sys.modules["proxsuite"]
+
+
+proxsuite = _import_generic_proxsuite()
+BUILD = proxsuite.proxqp.__name__.split(".")[1]  # "proxsuite_pywrap" (generic) or a SIMD build's name
 
 # the studies' tolerance on |x_jax - x_proxsuite|_inf per dtype (docs/solver.md)
 TOLERANCE = {"float64": 1e-6, "float32": 1e-4}

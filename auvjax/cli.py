@@ -723,7 +723,8 @@ def warn(message: str) -> None:
 
 def provenance(commit: str | None = None) -> dict:
     """The record every run's config carries: the commit it ran (``git_commit``, taken at the run's
-    start), the versions of what it ran on, the device and the machine."""
+    start), the versions of what it ran on, the device and the machine, and the ProxSuite build that
+    checked its QPs (``check.BUILD``; "not loaded" where the run checked none)."""
     import platform
     from importlib.metadata import PackageNotFoundError, version
 
@@ -739,7 +740,8 @@ def provenance(commit: str | None = None) -> dict:
     return dict(git_commit=commit, git_clean=_CLEAN_AT[commit] if commit in _CLEAN_AT else git_clean(),
                 versions=dict(python=platform.python_version(), jax=jax.__version__,
                               **{n: ver(n) for n in ("numpy", "proxsuite", "pandas", "SALib")}),
-                device=str(jax.devices()[0]), machine=f"{platform.machine()}, {os.cpu_count()} CPUs", cpu=cpu_model())
+                device=str(jax.devices()[0]), machine=f"{platform.machine()}, {os.cpu_count()} CPUs", cpu=cpu_model(),
+                proxsuite_build=getattr(sys.modules.get("auvjax.check"), "BUILD", "not loaded"))
 
 
 def cpu_model() -> str:

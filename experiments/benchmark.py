@@ -308,6 +308,7 @@ def run_loop(plants, n_seeds, steps):
     """The NumPy + ProxSuite loop, seed after seed: CSV rows and each plant's cross-track error series."""
     import jax
     import numpy as np
+    import proxsuite  # noqa: F401  the fastest SIMD build for the timed loop, before auvjax.check loads the generic one
 
     from auvjax import baseline, disturbances, montecarlo
     from auvjax.params import PAPER_MPC

@@ -195,3 +195,33 @@ def test_check_keeps_a_relaxed_qps_optimum():
     assert np.max(np.abs(warm - x_opt)) > 1e-3
     out = check.check_many(q, x_opt, np.ones(len(MARGIN_RELAXED), bool), penalty=S.penalty)
     assert np.all(out["err_inf"] <= 1e-9)
+
+
+REPEAT_CHECK = """
+import sys
+import numpy as np
+from auvjax import check
+with np.load(sys.argv[1]) as z:
+    q, x = [z[k] for k in ("H", "f", "C", "l", "u", "lb", "ub")], z["x"]
+outs = [check.check_many(q, x, np.zeros(x.shape[0], bool))["x_ref"] for _ in range(3)]
+print(check.BUILD, sum(int(np.any(o != outs[0])) for o in outs[1:]))
+"""
+
+
+def test_the_check_gives_the_same_reference_on_every_call(stress, tmp_path):
+    """A study's check loads ProxSuite's generic build: the same QPs checked three times in one process
+    give the same references bit for bit. The corpus's 345 hard QPs, each x moved by 1e-4 so that
+    ProxSuite iterates; in a fresh process, as a study has it (a test process may hold another build).
+    ProxSuite's AVX2 build fails this here: its repeats differed on 100 of these QPs by up to 1e-11
+    (docs/verification.md)."""
+    import subprocess
+    import sys
+
+    c, q = stress
+    hard = ~c["relaxed"]
+    x = c["x_ref"][hard] + 1e-4 * np.random.default_rng(0).standard_normal(c["x_ref"][hard].shape)
+    names = ("H", "f", "C", "l", "u", "lb", "ub")
+    np.savez(tmp_path / "qps.npz", x=x, **{k: np.asarray(a)[hard] for k, a in zip(names, q)})
+    out = subprocess.run([sys.executable, "-c", REPEAT_CHECK, str(tmp_path / "qps.npz")], capture_output=True,
+                         text=True, check=True).stdout.split()
+    assert out == ["proxsuite_pywrap", "0"]
