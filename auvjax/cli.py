@@ -3,7 +3,7 @@
 Every CLI in ``experiments/`` checks all of its options before any work and before it creates
 any file or folder. A bad option ends the program with one line on stderr that names the
 option, the value received and what is allowed, exit status 2, and no traceback. This module
-imports only the standard library, NumPy and ``auvjax.params`` (never JAX), so a bad command
+imports only the standard library, NumPy and plain-Python ``auvjax`` modules (never JAX), so a bad command
 fails in a fraction of a second. Name tables that live in JAX modules are repeated here
 (``TRAJECTORIES``, ``DISTURBANCES``, ``PLANTS``, ``DTYPES``); a test keeps them equal.
 
@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import inspect
 import json
 import math
 import os
@@ -69,7 +70,7 @@ import sys
 import tempfile
 from typing import NamedTuple
 
-from auvjax import io, params, runstore, waypoints
+from auvjax import io, params, runstore, studyconfig, waypoints
 
 # Names defined in JAX modules, repeated so validation does not import JAX (tests/test_reliability.py
 # checks them against trajectories.TRAJECTORIES, disturbances.PAPER, closedloop.PLANTS).
@@ -423,16 +424,13 @@ def study_config(a, **overrides):
     """(``closedloop.SimConfig``, ``VehicleParams``) of checked shared options, built by
     ``studyconfig.sim_config`` from those the script has; ``overrides`` are further ``SimConfig``
     fields (or option values). Imports JAX."""
-    from auvjax import studyconfig
-
     have = {n: getattr(a, n) for n in STUDY_CONFIG_OPTIONS if hasattr(a, n)}
     return studyconfig.sim_config(**{**have, **overrides})
 
 
-# the options ``studyconfig.sim_config`` takes (each its keyword of the same name)
-STUDY_CONFIG_OPTIONS = ("vehicle", "trajectory", "plant", "controller", "dtype", "steps", "qp_iters", "actuators",
-                        "allocation", "thruster_fault", "fault_mode", "fault_aware", "time_scale", "sensors",
-                        "filter_angular_noise")
+# the options ``studyconfig.sim_config`` takes: its keywords, each the option of the same name
+STUDY_CONFIG_OPTIONS = tuple(n for n, q in inspect.signature(studyconfig.sim_config).parameters.items()
+                             if q.kind is q.KEYWORD_ONLY)
 
 
 def vehicle(path: str, option: str = "--vehicle") -> str:

@@ -6,6 +6,9 @@ so the suite compiles it once.
 for ``SIM.steps`` steps from the given pose and velocity (the rest of the carry as
 ``closedloop.initial_carry``) and reduces the trace with the Monte Carlo engine's
 ``montecarlo.reduce_trace``: it returns ``(Trace, SeedResult)``.
+
+``assert_lanes_follow_keys(batched, swapped)`` compares a batched program's output with the same
+program's on the batch reversed (test_sensing_loop.py, test_estimator.py, test_thrusters.py).
 """
 
 import jax
@@ -56,3 +59,11 @@ def engine_lanes(cfg, dist: disturbances.DisturbanceParams, base_key, seeds, pla
     s0, v0 = nominal_start()
     _, res = rollout(s0, v0, stack(plants), stack([dist] * LANES), jnp.stack([k.disturbance for k in keys]))
     return res._replace(scales=jnp.stack(scales).reshape(LANES, len(cfg.param_error)))
+
+
+def assert_lanes_follow_keys(batched, swapped):
+    """Lane i of ``batched`` equals lane n - 1 - i of ``swapped`` (the same program run on the batch
+    reversed), every leaf bit for bit: a seed's run depends on its key, not on its lane or neighbours."""
+    assert jax.tree.structure(batched) == jax.tree.structure(swapped)
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(batched)[0], jax.tree.leaves(swapped)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[::-1], err_msg=jax.tree_util.keystr(path))

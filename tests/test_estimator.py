@@ -7,6 +7,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import lanes
 import numpy as np
 import pytest
 from frames import R_of, wrap_np
@@ -291,6 +292,4 @@ def test_a_seeds_run_depends_only_on_its_key(auv_nees):
     """The 48 seeds again in reverse order through the same program: each seed's NEES and final P are
     those of its first run, bit for bit (keys folded per seed, nothing read from the lane)."""
     n, eig = auv_nees
-    n_rev, eig_rev = jax.tree.map(np.asarray, auv_batch(keys_of(np.arange(48)[::-1])))
-    np.testing.assert_array_equal(n_rev[::-1], n)
-    np.testing.assert_array_equal(eig_rev[::-1], eig)
+    lanes.assert_lanes_follow_keys((n, eig), auv_batch(keys_of(np.arange(48)[::-1])))

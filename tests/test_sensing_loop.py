@@ -9,6 +9,7 @@ import importlib.util
 import os
 
 import jax
+import lanes
 import numpy as np
 import pytest
 
@@ -56,10 +57,7 @@ def test_sensed_lane_depends_only_on_its_key(sensed_runs):
     keys are folded from the run's key): seed i's lane of the batch equals, bit for bit, its lane of the
     reversed batch."""
     batched, swapped, _ = sensed_runs
-    for i in range(2):
-        for x, y in zip(jax.tree.leaves(jax.tree.map(lambda a: a[i], batched)),
-                        jax.tree.leaves(jax.tree.map(lambda a: a[1 - i], swapped))):
-            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    lanes.assert_lanes_follow_keys(batched, swapped)
     # the two seeds draw different sensor noise
     assert not np.allclose(np.asarray(batched.est.nees[0]), np.asarray(batched.est.nees[1]))
 

@@ -169,3 +169,19 @@ def test_a_study_config_is_built_by_the_library_from_plain_values(tmp_path):
     bare.write_text(text[:text.index("[thrusters]")])
     with pytest.raises(studyconfig.NoThrusters, match=r"v\.toml has no \[thrusters\] table"):
         studyconfig.sim_config(vehicle=str(bare), actuators="thrusters")
+
+
+def test_the_options_defaults_are_the_librarys():
+    """A shared option's default is ``studyconfig.sim_config``'s for the same keyword, where that has one
+    (None: the SimConfig's own default, e.g. the raster), so a script and a library call build the same run."""
+    import inspect
+
+    from auvjax import studyconfig
+
+    kw = inspect.signature(studyconfig.sim_config).parameters
+    assert cli.STUDY_CONFIG_OPTIONS == tuple(n for n in kw if n != "overrides")
+    assert set(cli.HARDWARE) <= set(kw)
+    for n in cli.STUDY_CONFIG_OPTIONS:
+        if kw[n].default is not None:
+            assert cli.STUDY_OPTIONS[n][0] == kw[n].default, n
+    assert sum(kw[n].default is not None for n in cli.STUDY_CONFIG_OPTIONS) >= 11

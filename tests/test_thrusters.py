@@ -17,6 +17,7 @@ import re
 
 import jax
 import jax.numpy as jnp
+import lanes
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -370,7 +371,7 @@ def random_runs():
     run = jax.jit(jax.vmap(_simulate))
     batched, swapped = run(SEED_KEYS), run(SEED_KEYS[::-1])
     one = [jax.tree.map(lambda a, i=i: np.asarray(a[i]), batched) for i in range(len(SEED_KEYS))]
-    return one, swapped
+    return one, batched, swapped
 
 
 def _sample_times(tr):
@@ -380,7 +381,7 @@ def _sample_times(tr):
 
 
 def test_closed_loop_records_each_seeds_fault_and_aware_allocation_drops_it(random_runs):
-    one, _ = random_runs
+    one, _, _ = random_runs
     faults = []
     for key, tr in zip(SEED_KEYS, one):
         drawn = thrusters.draw_fault(ACT_RANDOM.fault, jax.random.fold_in(key, closedloop.FAULT_KEY), 8,
@@ -406,13 +407,8 @@ def test_closed_loop_records_each_seeds_fault_and_aware_allocation_drops_it(rand
 def test_a_seeds_run_depends_only_on_its_key(random_runs):
     """The seeds under one vmap and the same program on the batch reversed: every Trace field of a seed,
     bit for bit, whatever its lane and neighbours (its fault, disturbance and allocation drawn from its key)."""
-    one, swapped = random_runs
-    n = len(one)
-    for i, tr in enumerate(one):
-        got = jax.tree.map(lambda a: a[n - 1 - i], swapped)
-        paths = jax.tree_util.tree_flatten_with_path(tr)[0]
-        for (path, a), b in zip(paths, jax.tree.leaves(got)):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path))
+    _, batched, swapped = random_runs
+    lanes.assert_lanes_follow_keys(batched, swapped)
 
 
 # --- 6. ideal actuators, and perfect thrusters against them ---------------------------------------------------------
