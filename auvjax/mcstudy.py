@@ -87,7 +87,7 @@ def hist_quantiles(counts: np.ndarray, qs) -> np.ndarray:
 # SeedResult fields that are per-step series: reduced (cte_bins) or checked (the rest), not kept in a batch
 SERIES = ("cte_bins", "s", "v", "qp_x", "qp_relaxed")
 THRUSTER_SERIES = ("u_lo", "u_hi", "alloc")
-THRUSTER_METRICS = ("shortfall_max", "saturated_fraction", "alloc_check_max_err")
+THRUSTER_METRICS = ("shortfall_max", "saturated_fraction", "cmd_jitter", "alloc_check_max_err")
 SENSING_METRICS = tuple(SensingResult._fields)
 CHECK_DIGITS = 12  # ProxSuite check errors are kept to 1e-12 (the reference is solved to eps_abs 1e-12)
 SUMMARY_METRICS = ("cte_mean_m", "cte_max_m", "cte_min_m", "cte_rms_m", "cte_final_m", "qp_residual_max",
@@ -259,6 +259,7 @@ def _thruster_row(b: SeedBatch, i, seed) -> dict:
     row = {"failed_thruster": int(th.failed_thruster[i]), "fault_time_s": ft if np.isfinite(ft) else float("nan"),
            "shortfall_max": float(th.shortfall_max[i]), "saturated_fraction": float(th.saturated_fraction[i])}
     row.update({f"saturated_fraction_{a}": float(th.axis_saturated_fraction[i, j]) for j, a in enumerate(AXES)})
+    row["cmd_jitter"] = float(th.cmd_jitter[i])
     row["alloc_check_max_err"] = alloc_err.get(seed, float("nan"))
     return row
 

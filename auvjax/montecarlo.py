@@ -150,6 +150,7 @@ class ThrusterResult(NamedTuple):
     shortfall_max: jax.Array  # the largest ||tau_cmd - B f|| over the actuated axes, N (N m)
     saturated_fraction: jax.Array  # the fraction of control samples with some thruster at a limit
     axis_saturated_fraction: jax.Array  # (6,) per axis, the fraction of control samples it fell short
+    cmd_jitter: jax.Array  # RMS change of a thruster's command per control sample over its f_max, thrusters' mean
     # series (steps, ...): the thrust-aware MPC box and the allocation QPs (steps, samples, ...)
     u_lo: jax.Array
     u_hi: jax.Array
@@ -196,7 +197,7 @@ def reduce_trace(cfg: MCConfig, scales, tr: closedloop.Trace) -> SeedResult:
         relaxed_steps=jnp.sum(tr.qp_relaxed), not_converged_steps=jnp.sum(~tr.qp_converged),
         diverged=diverged, cte_bins=bins, s=tr.s, v=tr.v_prev, qp_x=tr.qp_x, qp_relaxed=tr.qp_relaxed,
         lost=lost | diverged, time_to_loss=time_to_loss,  # a diverged seed is lost
-        thrusters=None if tr.act is None else _thruster_result(tr.act),
+        thrusters=None if tr.act is None else _thruster_result(tr.act, cfg.sim.actuators.layout),
         sensing=None if tr.est is None else _sensing_result(tr.est),
     )
     if tr.est is not None:  # the QPs were built on the estimate
@@ -215,12 +216,21 @@ def _sensing_result(e) -> SensingResult:
         fix_dropouts=jnp.sum(e.fix_dropouts))
 
 
-def _thruster_result(a: closedloop.ActTrace) -> ThrusterResult:
+def _thruster_result(a: closedloop.ActTrace, layout) -> ThrusterResult:
     per = a.period
     return ThrusterResult(
         failed_thruster=a.fault_index[0], fault_time=a.fault_t[0], shortfall_max=jnp.max(per.shortfall),
         saturated_fraction=jnp.mean(jnp.any(per.saturated, axis=-1)),
-        axis_saturated_fraction=jnp.mean(per.axes, axis=(0, 1)), u_lo=a.u_lo, u_hi=a.u_hi, alloc=per.alloc)
+        axis_saturated_fraction=jnp.mean(per.axes, axis=(0, 1)), cmd_jitter=command_jitter(per.alloc.x, layout.f_max),
+        u_lo=a.u_lo, u_hi=a.u_hi, alloc=per.alloc)
+
+
+def command_jitter(x, f_max):
+    """The jitter on a run's thruster commands: per thruster, the RMS of the change of its allocated force
+    from one control sample to the next over its forward limit f_max; the mean over the thrusters.
+    x: (steps, samples, n) the commands in time order."""
+    x = x.reshape(-1, x.shape[-1])
+    return jnp.mean(jnp.sqrt(jnp.mean(jnp.diff(x, axis=0) ** 2, axis=0)) / jnp.asarray(f_max, x.dtype))
 
 
 def _run_batch(cfg: MCConfig, dist, base_key, seeds, fractions=None):

@@ -29,6 +29,7 @@ from auvjax import (
     closedloop,
     disturbances,
     model,
+    montecarlo,
     params,
     plants,
     thrusters,
@@ -409,6 +410,21 @@ def test_a_seeds_run_depends_only_on_its_key(random_runs):
     bit for bit, whatever its lane and neighbours (its fault, disturbance and allocation drawn from its key)."""
     _, batched, swapped = random_runs
     lanes.assert_lanes_follow_keys(batched, swapped)
+
+
+def test_command_jitter_is_the_rms_change_of_each_command_over_its_limit(random_runs):
+    """``montecarlo.command_jitter``: by hand on two thrusters (one toggling 0 / 10 N every sample: RMS
+    change 10 N over f_max 50 N; one steady), then on each seed's allocated commands against a NumPy loop
+    over the thrusters, in time order across the MPC steps."""
+    x = jnp.asarray([[[0.0, 5.0], [10.0, 5.0]], [[0.0, 5.0], [10.0, 5.0]]])  # (steps, samples, thrusters)
+    assert float(montecarlo.command_jitter(x, (50.0, 40.0))) == pytest.approx(0.1, abs=1e-15)
+    one, _, _ = random_runs
+    for tr in one:
+        f = np.asarray(tr.act.period.alloc.x)
+        flat = f.reshape(-1, f.shape[-1])
+        want = np.mean([np.sqrt(np.mean(np.diff(flat[:, j]) ** 2)) / BLUE.f_max[j] for j in range(flat.shape[1])])
+        got = float(montecarlo.command_jitter(jnp.asarray(f), BLUE.f_max))
+        assert got == pytest.approx(want, rel=1e-12) and 0.0 < got < 1.0
 
 
 # --- 6. ideal actuators, and perfect thrusters against them ---------------------------------------------------------
