@@ -32,9 +32,9 @@ import numpy as np
 def _import_generic_proxsuite():
     """ProxSuite's generic build (no AVX2, no AVX-512). The package picks a SIMD build at import; the
     AVX2 build's last bits vary from call to call with the alignment of its own buffers, and ill-conditioned
-    QPs grow them into different check values (docs/verification.md). The generic build gives the same
-    answer on every call, by one code path on any x86 CPU; its iterations are slower, its certificates as fast
-    (docs/verification.md). A process holds one build: where proxsuite was imported before this module,
+    QPs grow them into different check values. The generic build gives the same answer on every call, by
+    one code path on any x86 CPU; its iterations are slower, its certificates as fast (docs/verification.md).
+    A process holds one build: where proxsuite was imported before this module,
     that build stays (``BUILD`` names it), as in the benchmark's timed loop, which takes the fastest."""
     if "proxsuite" not in sys.modules:
         sys.modules["proxsuite.instructionset"] = types.SimpleNamespace(has_AVX2=lambda: False,
