@@ -212,8 +212,7 @@ def test_the_check_gives_the_same_reference_on_every_call(stress, tmp_path):
     """A study's check loads ProxSuite's generic build: the same QPs checked three times in one process
     give the same references bit for bit. The corpus's 345 hard QPs, each x moved by 1e-4 so that
     ProxSuite iterates; in a fresh process, as a study has it (a test process may hold another build).
-    ProxSuite's AVX2 build fails this here: its repeats differed on 100 of these QPs by up to 1e-11
-    (docs/verification.md)."""
+    ProxSuite's AVX2 build fails this here: its repeats differed on 100 of these QPs (docs/verification.md)."""
     import subprocess
     import sys
 
