@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import textwrap
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -283,7 +285,7 @@ def margin(df, title: str, path: str) -> None:
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("lost fraction")
     axes[0, 0].legend(fontsize=8)
-    fig.suptitle(title, fontsize=10)
+    fig.suptitle(textwrap.fill(title, int(13 * 3.2 * len(groups))), fontsize=10)  # about 13 characters an inch
     fig.tight_layout()
     io.save_figure(fig, path)
     plt.close(fig)

@@ -276,11 +276,25 @@ def main(argv=None):
     if not args.no_figures:
         from auvjax import plots
 
-        plots.margin(m.margin, f"{cli.tag(args.trajectory)}, {args.disturbance} disturbance, {args.plant} plant, "
-                               f"{args.seeds} seeds per point", os.path.join(args.out, "margin.png"))
+        plots.margin(m.margin, figure_title(args), os.path.join(args.out, "margin.png"))
     store.finish()
     report(args, m, config)
     return 0
+
+
+def figure_title(a) -> str:
+    """The margin figure's title: vehicle, path, disturbance, plant, hardware where not ideal, seeds."""
+    parts = [cli.tag(a.vehicle), cli.tag(a.trajectory), f"{a.disturbance} disturbance", f"{a.plant} plant"]
+    if str(a.time_scale) not in ("1", "1.0"):
+        parts.append(f"time scale {a.time_scale}")
+    if a.actuators != "ideal":
+        parts.append(f"{a.actuators} ({a.allocation})")
+    if a.sensors != "perfect":
+        parts.append(f"sensors {cli.tag(a.sensors)}" + (f", filter angular noise x{a.filter_angular_noise:g}"
+                                                        if a.filter_angular_noise != 1.0 else ""))
+    if a.held != "none":
+        parts.append(f"held {a.held}")
+    return ", ".join(parts) + f", {a.seeds} seeds per point"
 
 
 def run_record(a, options, commit, vehicle, m, wall, groups, tol):

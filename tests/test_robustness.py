@@ -278,3 +278,19 @@ def test_filter_angular_noise_reaches_the_filter_and_nothing_else():
     assert q.q_v[:3] == base.q_v[:3] and q.q_v[3:] == tuple(100.0 * x for x in base.q_v[3:])
     assert (q.q_s, q.q_b, q.q_c) == (base.q_s, base.q_b, base.q_c)
     assert sim_of() == sim_of("--filter-angular-noise", "1") and sim_of().est_noise == base
+
+
+def test_the_figure_title_names_the_vehicle_and_the_hardware():
+    """robustness.figure_title: the paper's setting reads as before plus the vehicle; a real-hardware run names
+    its time scale, thrusters, sensors, filter tuning and held errors (the title wraps in plots.margin)."""
+    sys.path.insert(0, os.path.join(ROOT, "experiments"))
+    import robustness as script
+
+    p = script.build_parser()
+    assert script.figure_title(p.parse_args([])) == ("falcon, raster, random disturbance, dynamic plant, "
+                                                     "100 seeds per point")
+    real = script.figure_title(p.parse_args(["--vehicle", "bluerov2_heavy", "--actuators", "thrusters",
+                                             "--sensors", "default", "--filter-angular-noise", "100",
+                                             "--time-scale", "feasible", "--held", "rigid_body", "--seeds", "16"]))
+    assert real == ("bluerov2_heavy, raster, random disturbance, dynamic plant, time scale feasible, thrusters (qp), "
+                    "sensors default, filter angular noise x100, held rigid_body, 16 seeds per point")
