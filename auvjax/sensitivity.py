@@ -24,6 +24,7 @@ The designs and their results: docs/sensitivity.md.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from collections.abc import Callable
@@ -36,11 +37,16 @@ import pandas as pd
 from SALib.analyze import sobol as salib_analyze
 from SALib.sample import sobol as salib_sample
 
-from auvjax import metrics, montecarlo, runstore
+from auvjax import metrics, montecarlo, runstore, sensors
 from auvjax import params as vparams
 
 COEFFS = vparams.PERTURBABLE  # the columns of every scale matrix
 OAT_DEFAULT = (*COEFFS, "added_mass", "linear_damping", "quadratic_damping", "all")
+# sensor-noise factors (sensors in the loop only): noise_<sensor> scales every error sigma of that sensor
+# (``sensors.scale_noise``); a sensed design's scale matrix has these 5 columns after COEFFS
+NOISE = tuple(f"noise_{n}" for n in sensors.SENSORS)
+FACTORS = (*COEFFS, *NOISE)
+NOISE_GROUP = "sensor_noise"  # the five together
 
 
 # --- what a design varies ---------------------------------------------------------------------
@@ -48,7 +54,8 @@ OAT_DEFAULT = (*COEFFS, "added_mass", "linear_damping", "quadratic_damping", "al
 def parameters(spec: str, expand_groups: bool) -> tuple[tuple[str, tuple[str, ...]], ...]:
     """'X_dvx,damping' -> ((label, coefficients), ...).
 
-    A label is a coefficient name or a ``params.GROUPS`` name ('all': every coefficient).
+    A label is a coefficient name, a ``params.GROUPS`` name ('all': every coefficient), a sensor-noise
+    factor of ``NOISE`` (noise_dvl, ...) or 'sensor_noise' (all five; they need sensors in the loop).
     With ``expand_groups`` (Sobol, gradients: one factor per coefficient) a group becomes its
     coefficients; otherwise (one-at-a-time) a group is one parameter whose coefficients are
     scaled together. 'default' is ``OAT_DEFAULT`` (the 23 coefficients and 4 groups).
@@ -62,43 +69,53 @@ def parameters(spec: str, expand_groups: bool) -> tuple[tuple[str, tuple[str, ..
     for name in items:
         if name in vparams.GROUPS:
             coeffs = vparams.GROUPS[name]
-        elif name in COEFFS:
+        elif name == NOISE_GROUP:
+            coeffs = NOISE
+        elif name in FACTORS:
             coeffs = (name,)
         else:
             raise ValueError(f"--params: unknown coefficient or group {name!r}; groups: "
-                             f"{sorted(vparams.GROUPS)}, coefficients: {list(COEFFS)}")
+                             f"{sorted(vparams.GROUPS) + [NOISE_GROUP]}, coefficients: {list(COEFFS)}, "
+                             f"sensor noise: {list(NOISE)}")
         if expand_groups:
             out.update({c: (c,) for c in coeffs})
         else:
             out[name] = coeffs
-    if expand_groups:  # Table 1 order, each coefficient once
-        return tuple((c, (c,)) for c in COEFFS if c in out)
+    if expand_groups:  # Table 1 order, then the sensors', each factor once
+        return tuple((c, (c,)) for c in FACTORS if c in out)
     return tuple(out.items())
 
 
-def full_scales(coeffs, x) -> np.ndarray:
-    """(rows, len(coeffs)) scale factors of the named coefficients -> (rows, len(COEFFS)), others 1.0."""
+def columns(cfg: montecarlo.MCConfig) -> tuple[str, ...]:
+    """The columns of a design's scale matrix: ``COEFFS``, and ``NOISE`` after them when the sensors are in the
+    loop (``FACTORS``), so a sensed design runs one program whichever factors it varies."""
+    return FACTORS if cfg.sim.sensed else COEFFS
+
+
+def full_scales(coeffs, x, names=COEFFS) -> np.ndarray:
+    """(rows, len(coeffs)) scale factors of the named factors -> (rows, len(names)), the others 1.0."""
     x = np.asarray(x, dtype=float)
-    out = np.ones((x.shape[0], len(COEFFS)))
+    out = np.ones((x.shape[0], len(names)))
     for j, c in enumerate(coeffs):
-        out[:, COEFFS.index(c)] = x[:, j]
+        out[:, names.index(c)] = x[:, j]
     return out
 
 
-def oat_design(params, grid) -> np.ndarray:
+def oat_design(params, grid, names=COEFFS) -> np.ndarray:
     """One-at-a-time: for each parameter, every grid scale on all its coefficients, the rest 1.0.
 
     Args:
         params: ((label, coefficients), ...) as returned by ``parameters``.
         grid: the scale factors (``oat_grid``).
+        names: the matrix's columns (``columns``).
 
     Returns:
-        Scale factors (len(params) * len(grid), len(COEFFS)), parameter-major.
+        Scale factors (len(params) * len(grid), len(names)), parameter-major.
     """
     rows = []
     for _, coeffs in params:
         for s in grid:
-            rows.append(full_scales(coeffs, np.full((1, len(coeffs)), s))[0])
+            rows.append(full_scales(coeffs, np.full((1, len(coeffs)), s), names)[0])
     return np.stack(rows)
 
 
@@ -139,7 +156,16 @@ def censored(cte_mean, lost, threshold):
     return jnp.where(lost, threshold, cte_mean)
 
 
+def with_noise(cfg: montecarlo.MCConfig, factors) -> montecarlo.MCConfig:
+    """``cfg`` with each sensor's error sigmas times its factor (``NOISE`` order; traced values allowed, so a
+    batch varies them per run). The filter is told the scaled sigmas, as it is told the shipped ones."""
+    sensed = sensors.scale_noise(cfg.sim.sensing, **dict(zip(sensors.SENSORS, factors)))
+    return dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensing=sensed))
+
+
 def _run(cfg, dist, base_key, seed, scales) -> RunStats:
+    if scales.shape[-1] == len(FACTORS):  # a sensed design: its last columns scale the sensors' noise
+        cfg, scales = with_noise(cfg, scales[len(COEFFS):]), scales[:len(COEFFS)]
     r = montecarlo.run_seed_scaled(cfg, dist, base_key, seed, COEFFS, scales)
     return RunStats(r.cte_mean, r.cte_max, r.diverged, is_lost(r), r.relaxed_steps, r.not_converged_steps)
 
@@ -172,7 +198,7 @@ class DesignBatch(NamedTuple):
     """One batch of a design's runs (``evaluate``): their seeds and plant scales, and their statistics."""
 
     seed: np.ndarray  # (n,) the runs' disturbance seeds
-    scales: np.ndarray  # (n, len(COEFFS)) the runs' plant scale factors
+    scales: np.ndarray  # (n, len(columns(cfg))) the runs' plant (and sensor-noise) scale factors
     stats: RunStats  # (n,) each
 
 
@@ -191,7 +217,8 @@ def evaluate(cfg: montecarlo.MCConfig, dist, base_key, seeds, scales, batch_size
         dist: the disturbance model's parameters.
         base_key: the base PRNG key; seed i's disturbance key is the engine's for seed i.
         seeds: (S,) seed indices, the same at every point.
-        scales: (points, len(COEFFS)) scale factors of the dynamic plant's coefficients.
+        scales: (points, len(COEFFS)) scale factors of the dynamic plant's coefficients; with the sensors in
+            the loop, (points, len(FACTORS)): then also of the sensors' noise (``with_noise``).
         batch_size: runs per compiled call (default: all points x seeds); a multiple of
             ``cfg.vector_width``. The last batch is padded by repeating its first run, so every
             batch has one shape.
@@ -209,8 +236,9 @@ def evaluate(cfg: montecarlo.MCConfig, dist, base_key, seeds, scales, batch_size
 
     seeds = np.asarray(seeds)
     scales = np.asarray(scales, dtype=float)
-    if scales.ndim != 2 or scales.shape[1] != len(COEFFS):
-        raise ValueError(f"scales must have shape (points, {len(COEFFS)}), got {scales.shape}")
+    width = len(columns(cfg))
+    if scales.ndim != 2 or scales.shape[1] not in {len(COEFFS), width}:
+        raise ValueError(f"scales must have shape (points, {width}), got {scales.shape}")
     n_pts, n_seeds = scales.shape[0], seeds.size
     all_seeds = np.tile(seeds, n_pts)
     all_scales = np.repeat(scales, n_seeds, axis=0)
@@ -425,8 +453,8 @@ def closed_loop_evaluator(cfg, dist, base_key, seeds, coeffs, batch_size=None, o
 
     def evaluator(x):
         nonlocal runs_before
-        r = evaluate(cfg, dist, base_key, seeds, full_scales(coeffs, x), batch_size, on_batch, store=store,
-                     saved=saved, key_offset=runs_before)
+        r = evaluate(cfg, dist, base_key, seeds, full_scales(coeffs, x, columns(cfg)), batch_size, on_batch,
+                     store=store, saved=saved, key_offset=runs_before)
         runs_before += x.shape[0] * len(seeds)
         s = summarise(r, threshold)
         return {"y": s.log_J.to_numpy(), "lost_fraction": s.lost_fraction.to_numpy(),
@@ -609,7 +637,7 @@ def run_oat(cfg: montecarlo.MCConfig, dist, base_key, seeds, params, half_range:
     """
     threshold = loss_threshold(cfg)
     grid = oat_grid(half_range, points)
-    design = oat_design(params, grid)
+    design = oat_design(params, grid, columns(cfg))
     r = evaluate(cfg, dist, base_key, seeds, design, batch_for(points * len(seeds), batch_size, cfg.vector_width),
                  timer, store=store, saved=saved)
     table = oat_table(params, grid, r, threshold)

@@ -45,7 +45,10 @@ def _common(p, cmd):
                           seeds_help="disturbance seeds, the same at every design point (common random numbers)")
     p.add_argument("--params", default=d["params"],
                    help="comma-separated coefficients and groups (added_mass, linear_damping, quadratic_damping, "
-                        "damping, mass, buoyancy, cob, restoring, all); "
+                        "damping, mass, buoyancy, cob, restoring, all), and with sensors in the loop (--sensors) "
+                        "sensor-noise factors (noise_dvl, noise_ahrs, noise_gyro, noise_depth, noise_fix; "
+                        "sensor_noise: all five), each scaling every error sigma of its sensor"
+                        + (", not in grad" if cmd == "grad" else "") + "; "
                         + ("a group is one parameter scaled together; 'default': the 23 coefficients and the groups "
                            "added_mass, linear_damping, quadratic_damping, all" if cmd == "oat"
                            else "groups expand to one factor per coefficient"))
@@ -153,6 +156,13 @@ def validate(p, a):
             raise cli.UsageError(str(e)) from None
         if a.cmd == "sobol" and len(prm) < 2:
             raise cli.UsageError(f"--params: Sobol indices need at least 2 factors, got {a.params!r}")
+        noise = [c for _, cs in prm for c in cs if c in sensitivity.NOISE]
+        if noise and a.cmd == "grad":
+            raise cli.UsageError(f"--params {noise[0]}: grad differentiates by plant coefficients only; use oat or "
+                                 "sobol for sensor noise")
+        if noise and a.sensors == "perfect":
+            raise cli.UsageError(f"--params {noise[0]}: sensor noise needs the sensors in the loop (--sensors default "
+                                 "or a sensors file), got --sensors perfect")
     return prm
 
 

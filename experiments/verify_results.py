@@ -11,7 +11,8 @@ with `--config` pointing at that file, so with the options it was made with, nar
     estimation    --seeds seeds of one vehicle and controller     per_seed.csv, by vehicle, controller,
                   (the first), at a sensed level (and perfect,    actuators, sensing, seed
                   where the run had it)
-    sensitivity   oat: one coefficient (X_dvx), all its seeds    oat.csv, by parameter, scale
+    sensitivity   oat: one coefficient (X_dvx, or the design's    oat.csv, by parameter, scale
+                  first parameter without it), all its seeds
                   grad: one coefficient (X_dvx)                  gradients.csv, by parameter: grad_fd,
                                                                  grad_fd_coarse
                   sobol: the first 2 (D + 2) sample rows          sobol_sample.csv, row by row
@@ -158,7 +159,10 @@ def slices(seeds: int) -> list[Slice]:
             continue
         base = (design, "--config", cfg, "--quiet", "--no-figures", "--out", "OUT")
         if design == "oat":
-            out.append(Slice(cfg, "sensitivity", f"oat, {OAT_GRAD_PARAM}", base + ("--params", OAT_GRAD_PARAM),
+            with open(os.path.join(ROOT, cfg)) as fh:
+                labels = list(json.load(fh).get("parameters", [OAT_GRAD_PARAM]))
+            p = OAT_GRAD_PARAM if OAT_GRAD_PARAM in labels else labels[0]  # a design without X_dvx: its first
+            out.append(Slice(cfg, "sensitivity", f"oat, {p}", base + ("--params", p),
                              (Table(os.path.join(folder, "oat.csv"), "oat.csv", ("parameter", "scale")),)))
         elif design == "grad":
             # jacfwd's tangents are batched: one coefficient's AD columns (and J, which scales the dlogJ columns)

@@ -18,7 +18,7 @@ import pandas as pd
 import pytest
 from kill import kill_at_first_batch
 
-from auvjax import closedloop, disturbances, montecarlo, params, runstore, sensitivity
+from auvjax import closedloop, disturbances, montecarlo, params, runstore, sensitivity, sensors
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 14  # statistics start after 5 s (step 11): 3 samples of the error, after 7 s of closed loop
@@ -103,6 +103,29 @@ def ishigami(X, a=7.0, b=0.1):
     return {"y": np.sin(X[:, 0]) + a * np.sin(X[:, 1]) ** 2 + b * X[:, 2] ** 4 * np.sin(X[:, 0])}
 
 
+def test_a_sensor_noise_factor_is_the_sensor_config_it_scales():
+    """A sensed design's noise_<sensor> column scales that sensor's error sigmas in the run (traced, one program
+    for every factor value): its row at DVL noise x3 is the run of a static configuration whose DVL is
+    ``sensors.scale_noise(DEFAULT, dvl=3)`` (same seeds, keys and draws; the filter is told the scaled sigmas
+    in both), and the factor moves the result far more than that (so the test would see it ignored).
+    Tolerance 1e-12 relative: the static program holds the sigmas as compile-time constants, which XLA folds
+    (a / c -> a * (1 / c)), so the two agree to rounding (measured 5e-16), not bit for bit."""
+    seeds = np.arange(2)
+    cfg = montecarlo.MCConfig(sim=dataclasses.replace(SIM, sensing=sensors.DEFAULT))
+    names = sensitivity.columns(cfg)
+    assert names == sensitivity.FACTORS and names[-5:] == ("noise_dvl", "noise_ahrs", "noise_gyro", "noise_depth",
+                                                           "noise_fix")
+    design = sensitivity.oat_design(sensitivity.parameters("noise_dvl", expand_groups=False), [1.0, 3.0], names)
+    assert design.shape == (2, len(names)) and design[1, names.index("noise_dvl")] == 3.0
+    r = sensitivity.evaluate(cfg, DIST, KEY, seeds, design, BATCH)
+    x3 = montecarlo.MCConfig(sim=dataclasses.replace(SIM, sensing=sensors.scale_noise(sensors.DEFAULT, dvl=3.0)))
+    static = sensitivity.evaluate(x3, DIST, KEY, seeds, np.ones((1, len(sensitivity.COEFFS))), BATCH)
+    for f in ("cte_mean", "cte_max"):
+        np.testing.assert_allclose(getattr(r, f)[1], getattr(static, f)[0], rtol=1e-12, atol=0, err_msg=f)
+    np.testing.assert_array_equal(r.diverged[1], static.diverged[0])
+    assert not r.diverged.any() and np.all(np.abs(r.cte_mean[1] / r.cte_mean[0] - 1) > 1e-6)
+
+
 def test_sobol_path_recovers_the_ishigami_indices():
     """The closed loop's Sobol path (sample, evaluate in chunks, analyse) on Ishigami's function,
     whose indices are known in closed form (Ishigami & Homma 1990; a = 7, b = 0.1):
@@ -126,6 +149,12 @@ def test_parameters_and_tornado():
     assert len(sensitivity.parameters("default", expand_groups=False)) == 27
     with pytest.raises(ValueError, match="--params: unknown coefficient or group 'fins'"):
         sensitivity.parameters("fins", expand_groups=False)
+    assert sensitivity.parameters("noise_fix,sensor_noise", expand_groups=True) == tuple(
+        (n, (n,)) for n in sensitivity.NOISE)  # FACTORS order, each once
+    assert sensitivity.parameters("sensor_noise,X_dvx", expand_groups=False) == (
+        ("sensor_noise", sensitivity.NOISE), ("X_dvx", ("X_dvx",)))
+    np.testing.assert_array_equal(sensitivity.full_scales(["noise_gyro"], [[2.0]], sensitivity.FACTORS),
+                                  [[1.0] * (len(sensitivity.COEFFS) + 2) + [2.0, 1.0, 1.0]])
     oat = pd.DataFrame({"parameter": ["a"] * 3 + ["b"] * 3, "scale": [0.5, 1.0, 1.5] * 2,
                         "cte_censored_mean": [1.0, 1.0, 1.1, 5.0, 1.0, 0.5], "lost_fraction": [0, 0, 0, 1, 0, 0]})
     tor = sensitivity.tornado_table(oat)
@@ -231,6 +260,8 @@ def test_a_saved_batch_of_other_design_points_is_computed_again(tmp_path):
     (["oat", "--points", "4"], "--points must be odd"),
     (["sobol", "--n-base", "100"], "--n-base must be a power of 2"),
     (["grad", "--params", "fins"], "--params: unknown coefficient"),
+    (["oat", "--params", "noise_dvl"], "sensor noise needs the sensors in the loop"),
+    (["grad", "--params", "sensor_noise", "--sensors", "default"], "grad differentiates by plant coefficients only"),
 ])
 def test_cli_bad_input_one_line_exit_2(tmp_path, args, needle):
     out = tmp_path / "never"
