@@ -189,7 +189,11 @@ def oat_curves(oat, path: str) -> None:
             ax2.tick_params(labelsize=6, colors="tab:red")
     for ax in axes.reshape(-1)[len(names):]:
         ax.set_visible(False)
-    fig.supxlabel("scale factor on the plant coefficient (controller: Table 1)", fontsize=9)
+    noise = [n.startswith("noise_") or n == "sensor_noise" for n in names]  # sensitivity.NOISE, NOISE_GROUP
+    fig.supxlabel("scale factor on the sensor's error sigmas (the filter told them)" if all(noise) else
+                  "scale factor on the plant coefficient (controller: Table 1)" if not any(noise) else
+                  "scale factor on the plant coefficient (controller: Table 1) or the sensor's error sigmas",
+                  fontsize=9)
     fig.supylabel("mean cross-track error,\ntracked seeds (m)", fontsize=9)
     fig.suptitle("one at a time (red, right axis: fraction of seeds that lost the path)", fontsize=9)
     fig.tight_layout()
