@@ -1,8 +1,11 @@
-"""Sensitivity of tracking to plant-coefficient errors: one-at-a-time, Sobol (SALib) and AD gradients.
+"""Sensitivity of tracking to plant-coefficient errors (and, with the sensors in the loop, to each sensor's
+noise): one-at-a-time, Sobol (SALib) and AD gradients.
 
 Every design is a matrix of scale factors, one row per design point and one column per coefficient
 of ``COEFFS`` (all perturbable Table 1 coefficients): the dynamic plant's coefficient j is Table 1's
-times ``scales[:, j]``; the controller and the dynamic inversion keep Table 1. Coefficients a design
+times ``scales[:, j]``; the controller and the dynamic inversion keep Table 1. With the sensors in the
+loop the matrix has the five ``NOISE`` columns after them (``columns``): each sensor's error sigmas times
+its factor (``with_noise``). Coefficients a design
 does not vary are scaled by exactly 1.0, so one compiled program serves every design and a point at
 1.0 is bit-identical to the Monte Carlo engine's run with zero-width errors (``param_error`` all 0).
 Each point runs over the same seeds (common random numbers: seed i's disturbance key is

@@ -1,4 +1,5 @@
 """Sensitivity of tracking to errors in the plant's hydrodynamic coefficients: oat, sobol, grad.
+With the sensors in the loop (--sensors), oat and sobol also take each sensor's noise as a factor.
 
 The dynamic plant uses scaled Table 1 coefficients, the controller and the dynamic inversion keep
 Table 1. Every design point runs over the same disturbance seeds (common random numbers) through
@@ -19,6 +20,7 @@ Each also writes <subcommand>_config.json (options, versions, timings). Examples
     python experiments/sensitivity.py sobol
     python experiments/sensitivity.py grad
     python experiments/sensitivity.py oat --params X_dvx,damping --points 5 --seeds 4 --steps 40
+    python experiments/sensitivity.py oat --params sensor_noise,noise_fix --sensors default --controller dob
 """
 
 from __future__ import annotations
