@@ -283,8 +283,7 @@ def test_filter_angular_noise_reaches_the_filter_and_nothing_else():
 def test_the_figure_title_names_the_vehicle_and_the_hardware():
     """robustness.figure_title: the paper's setting reads as before plus the vehicle; a real-hardware run names
     its time scale, thrusters, sensors, filter tuning and held errors (the title wraps in plots.margin)."""
-    sys.path.insert(0, os.path.join(ROOT, "experiments"))
-    import robustness as script
+    from auvjax_experiments import robustness as script  # experiments/robustness.py, installed
 
     p = script.build_parser()
     assert script.figure_title(p.parse_args([])) == ("falcon, raster, random disturbance, dynamic plant, "
