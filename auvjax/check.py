@@ -12,9 +12,11 @@ least squares on stationarity, clipped to the sign each side allows, and ProxSui
 (x, z) without Ruiz scaling. Its stopping test is then a KKT certificate: stationarity and
 primal feasibility within eps, z sign-feasible and zero off the active rows by construction. A
 polished JAX solution passes it in 0 iterations; any other x gets ordinary ProxSuite iterations.
-A relaxed QP's slack problem is warm-started from x alone at eps_abs 1e-9 (tighter targets make
-ProxSuite slow on it); where that solve stops unsolved or away from x, it is solved again cold at
-eps_abs 1e-11 (``penalty_reference``).
+A relaxed QP's slack problem is certified the same way, at (x, its violations s) and their
+multipliers (``slack_certificate``, eps_abs 1e-9: the multipliers reach the penalty 1e5); where that
+fails, it is warm-started from x alone at eps_abs 1e-9 (tighter targets make ProxSuite slow on it), and
+where that solve stops unsolved or away from x, it is solved again cold at eps_abs 1e-11
+(``penalty_reference``).
 This start is cheaper than one from x alone with scaling, and more accurate: the scaled stopping
 test loosens the accuracy in the original units (docs/performance.md, docs/reproduction.md). A
 failed warm solve falls back to a cold, scaled one. ProxSuite's quirks relied on here: docs/solver.md.
@@ -54,6 +56,10 @@ TOLERANCE = {"float64": 1e-6, "float32": 1e-4}
 BIG = 1e20  # ProxSuite's stand-in for an infinite bound
 RELAXED_AGREE = 1e-9  # ``penalty_reference``: a solution this far from x0 is solved again, cold, at
 RELAXED_EPS, RELAXED_MAX_ITER = 1e-11, 1000  # this eps_abs and iteration cap (it takes 50-110 where it ends)
+# ``slack_certificate``: eps_abs of the KKT test at x0, at most CERT_EPS and CERT_X_TOL * lambda_min(H), so that a
+# certified x0 is within about CERT_X_TOL of the penalty problem's optimum (rounding at |y| ~ penalty = 1e5
+# keeps the residuals above 1e-11)
+CERT_EPS, CERT_X_TOL = 1e-9, 1e-8
 
 
 class CheckResult(NamedTuple):
@@ -123,14 +129,47 @@ def reference(H, f, C, l, u, lb, ub, penalty=np.inf, *, x0=None, eps=1e-12, max_
     return solve_dense(H, f, Cfull, lo, hi, x0, eps=eps, max_iter=max_iter, z0=z0, scale=False)
 
 
+def slack_problem(H, f, C, l, u, lb, ub, penalty):
+    """The exact-penalty problem as a hard QP in (x, s): min 1/2 x'Hx + f'x + penalty 1's subject to
+    Cx - s <= u, Cx + s >= l, lb <= x <= ub, s >= 0 (infinite bounds as inf)."""
+    n, m = f.shape[0], C.shape[0]
+    Hs = np.zeros((n + m, n + m))
+    Hs[:n, :n] = H
+    eye = np.eye(m)
+    return (Hs, np.concatenate([f, np.full(m, penalty)]), np.block([[C, -eye], [C, eye]]),
+            np.concatenate([np.full(m, -np.inf), l]), np.concatenate([u, np.full(m, np.inf)]),
+            np.concatenate([lb, np.zeros(m)]), np.concatenate([ub, np.full(m, np.inf)]))
+
+
+def slack_certificate(H, f, C, l, u, lb, ub, penalty, x0) -> bool:
+    """Whether x0 is the exact-penalty problem's optimum by ProxSuite's KKT test: the slack problem
+    (``slack_problem``) warm-started unscaled at (x0, s0 = the rows' violations) and their active-set
+    multipliers (``active_duals``), as the hard QPs are certified, passes in 0 iterations at eps_abs
+    min(``CERT_EPS``, ``CERT_X_TOL`` lambda_min(H)). Then x0 solves the problem with its gradient and
+    bounds moved by at most that eps, and so lies within about ``CERT_X_TOL`` of the optimum (the
+    objective is strongly convex in x with modulus lambda_min(H))."""
+    H, f, C, l, u, lb, ub, x0 = (np.asarray(a, dtype=np.float64) for a in (H, f, C, l, u, lb, ub, x0))
+    eps = min(CERT_EPS, CERT_X_TOL * float(np.linalg.eigvalsh(H)[0]))
+    if eps <= 0:
+        return False
+    Cx = C @ x0
+    s0 = np.maximum(np.maximum(_fin(l) - Cx, Cx - _fin(u)), 0.0)
+    _, status, iters = reference(*slack_problem(H, f, C, l, u, lb, ub, penalty), x0=np.concatenate([x0, s0]),
+                                 eps=eps, max_iter=1)
+    return status == "PROXQP_SOLVED" and iters == 0
+
+
 def penalty_reference(H, f, C, l, u, lb, ub, penalty, *, x0=None, eps=1e-12, max_iter=1000):
-    """The exact-penalty problem's ProxSuite solution, as ``reference``, made sure of: its slack
-    problem is flat and badly scaled, and at eps_abs 1e-9, warm-started at a point x0 or cold,
-    ProxSuite can stop at a worse point (up to 7.8e-3 away, objective 2e-5 higher, docs/solver.md).
-    Where that solve stops unsolved (1,000 iterations can leave a point 1e-5 off and outside the box)
-    or more than ``RELAXED_AGREE`` from x0 (always, without x0), the problem is solved again cold at
-    eps_abs 1e-11, and that solution is the reference where ProxSuite reports it solved. Returns
-    (x, status name, iterations of both solves)."""
+    """The exact-penalty problem's ProxSuite solution, as ``reference``, made sure of. First, where x0
+    is given, its certificate (``slack_certificate``): a certified x0 is the reference (0 iterations).
+    Otherwise: the slack problem is flat and badly scaled, and at eps_abs 1e-9, warm-started at a point
+    x0 or cold, ProxSuite can stop at a worse point (up to 7.8e-3 away, objective 2e-5 higher,
+    docs/solver.md). Where that solve stops unsolved (1,000 iterations can leave a point 1e-5 off and
+    outside the box) or more than ``RELAXED_AGREE`` from x0 (always, without x0), the problem is solved
+    again cold at eps_abs 1e-11, and that solution is the reference where ProxSuite reports it solved.
+    Returns (x, status name, iterations of both solves)."""
+    if x0 is not None and slack_certificate(H, f, C, l, u, lb, ub, penalty, x0):
+        return np.array(x0, dtype=np.float64), "PROXQP_SOLVED", 0
     x, status, iters = reference(H, f, C, l, u, lb, ub, penalty, x0=x0, eps=eps, max_iter=max_iter)
     if status != "PROXQP_SOLVED" or x0 is None or np.max(np.abs(x - x0)) > RELAXED_AGREE:
         x_t, st_t, it_t = reference(H, f, C, l, u, lb, ub, penalty, eps=RELAXED_EPS, max_iter=RELAXED_MAX_ITER,

@@ -197,6 +197,32 @@ def test_check_keeps_a_relaxed_qps_optimum():
     assert np.all(out["err_inf"] <= 1e-9)
 
 
+def test_a_relaxed_qps_certificate_holds_at_its_optimum_only(stress, cold):
+    """``check.slack_certificate`` on the corpus's relaxed QPs at the JAX solver's cold solutions: it holds
+    on most, and where it holds the solution is within the product's 1e-6 of the stored ProxSuite reference
+    (measured: 1.5e-7 at most, on a QP where the stored reference's objective is the higher and a cold
+    ProxSuite solve at eps_abs 1e-12 ends 4e-14 from ours); each solution moved by 1e-7 in one free component
+    fails it (the test has teeth: with H >= 0.2 I the move leaves a stationarity residual near 2e-8, far
+    above its eps 1e-9). ``check_many`` then gives such a QP the solution itself as its reference, in 0
+    iterations."""
+    c, q = stress
+    rel = np.flatnonzero(c["relaxed"])
+    A = [np.asarray(a) for a in q]
+    x = cold.x.astype(np.float64)
+    held = np.array([check.slack_certificate(*[a[i] for a in A], S.penalty, x[i]) for i in rel])
+    assert held.mean() >= 0.8
+    err = np.max(np.abs(x[rel] - c["x_ref"][rel]), axis=1)
+    assert np.all(err[held] <= TOL64)
+    for i in rel[held][:20]:
+        j = np.flatnonzero((x[i] > A[5][i] + 1e-3) & (x[i] < A[6][i] - 1e-3))[0]
+        moved = x[i].copy()
+        moved[j] += 1e-7
+        assert not check.slack_certificate(*[a[i] for a in A], S.penalty, moved)
+    out = check.check_many([a[rel] for a in A], x[rel], np.ones(rel.size, bool), penalty=S.penalty)
+    assert np.all(out["ref_iters"][held] == 0) and np.all(out["err_inf"][held] == 0)
+    assert np.all(out["err_inf"] <= TOL64)
+
+
 REPEAT_CHECK = """
 import sys
 import numpy as np
