@@ -149,6 +149,7 @@ class Study(NamedTuple):
     first_batch_s: float | None  # wall time of the first batch computed here, compile included
     n_loaded: int  # batches loaded from an earlier run instead of computed
     paths_s: np.ndarray | None  # (k_paths, steps + 1, 6) poses of the first seeds, when computed here
+    check_s: float = 0.0  # seconds inside the ProxSuite check of the batches computed here, summed over its threads
 
 
 def study_batch_size(n_seeds: int, batch_size: int, vector_width: int, n_devices: int) -> int:
@@ -187,7 +188,7 @@ def run_study(cfg: MCConfig, dist: DisturbanceParams, base_key, seed_start: int,
     share = [study.Batch(int(seeds[0]), seeds, n)
              for i, (seeds, n) in enumerate(montecarlo.batches(seed_start, n_seeds, size))
              if i % num_processes == process_id]
-    first, paths = [], []
+    first, paths, checked = [], [], []
 
     def compute(bt):
         tb = time.time()
@@ -199,10 +200,12 @@ def run_study(cfg: MCConfig, dist: DisturbanceParams, base_key, seed_start: int,
         idx = [i for i in range(bt.n) if bt.seeds[i] - seed_start < n_check and not b.result.diverged[i]]
 
         def check_batch():
+            tc = time.time()
             err = check_runs(cfg.sim, res, idx)
             # to 1e-12, the reference's own accuracy (eps_abs): ProxSuite's last bits depend on its
             # memory layout, which differs between processes; a resumed run must give the same tables
             alloc = None if res.thrusters is None else np.round(check_alloc_runs(cfg.sim, res, idx), CHECK_DIGITS)
+            checked.append(time.time() - tc)
             return b._replace(check_seed=b.seed[np.asarray(idx, dtype=np.int64)],
                               check_err=np.round(err, CHECK_DIGITS), alloc_check_err=alloc)
 
@@ -217,7 +220,8 @@ def run_study(cfg: MCConfig, dist: DisturbanceParams, base_key, seed_start: int,
     if num_processes > 1:
         done = {lo: load_batch(b) for lo, b in runstore.gather(
             {lo: runstore.flatten(b) for lo, b in done.items()}).items()}  # every process's batches, on every process
-    return Study([done[lo] for lo in sorted(done)], first[0] if first else None, n_loaded, paths[0] if paths else None)
+    return Study([done[lo] for lo in sorted(done)], first[0] if first else None, n_loaded, paths[0] if paths else None,
+                 float(sum(checked)))
 
 
 def seed_table(batches, names):

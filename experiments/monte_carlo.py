@@ -142,7 +142,7 @@ def main(argv=None):
     qp_check = mcstudy.check_summary(st.batches, check.TOLERANCE[args.dtype])
     config = dict(options=options, param_error=dict(perr), vehicle=vehicle._asdict(), **cli.provenance(commit),
                   n_local_devices=len(jax.local_devices()), vector_width=cfg.vector_width, wall_s=wall,
-                  first_batch_s_incl_compile=st.first_batch_s, seeds_per_s=args.seeds / wall,
+                  first_batch_s_incl_compile=st.first_batch_s, check_s=st.check_s, seeds_per_s=args.seeds / wall,
                   batches_resumed=st.n_loaded, n_diverged=int(per_seed.diverged.sum()),
                   n_lost=int(per_seed.lost.sum()), qp_check=qp_check, ci_method=CI_METHOD)
     io.write_csv(per_seed, os.path.join(args.out, "per_seed.csv"))

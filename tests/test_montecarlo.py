@@ -163,6 +163,8 @@ def test_cli_end_to_end(tmp_path):
                                [x.mean(), x.std(ddof=1), np.median(x), x.max()])
     for name in ("config.json", "cte_time.png", "cte_hist.png", "paths_3d.png"):
         assert (out / name).exists(), name
+    conf = json.loads((out / "config.json").read_text())
+    assert conf["qp_check"]["n_qps_checked"] == 2 * 12 and 0 < conf["check_s"] < conf["wall_s"]
 
 
 @pytest.mark.parametrize("args, needle", [
