@@ -242,9 +242,8 @@ def _new_qp(n, m, eps, max_iter, warm):
 
 def solve_dense(H, f, C, lo, hi, x0, *, eps, max_iter, z0=None, scale=True, qp=None, fresh=True):
     """One ProxSuite solve. ``qp``: an object from ``_new_qp`` of the same sizes to reuse (unscaled
-    warm solves): ``fresh`` inits it, otherwise ``update`` replaces its data (H None: it keeps its H). A
-    certificate costs less that way than with a new object and ``init``, with the same solutions
-    (docs/performance.md)."""
+    warm solves): ``fresh`` inits it, otherwise ``update`` replaces all its data. A certificate costs
+    less that way than with a new object and ``init``, with the same solutions (docs/performance.md)."""
     if qp is None:
         qp = _new_qp(H.shape[0], C.shape[0], eps, max_iter, x0 is not None)
     if fresh:
@@ -329,12 +328,11 @@ def _certify(qps, x, relaxed, eps, out: _Refs) -> None:
         bl, bu = np.concatenate([_fin(l), _fin(lb)], axis=1), np.concatenate([_fin(u), _fin(ub)], axis=1)
         rows = np.zeros((m + n, n))
         rows[m:] = np.eye(n)
-        shared = H.strides[0] == 0  # one H broadcast to every QP (``closedloop.qp_data_from_states``)
         for j, k in enumerate(hard):
             rows[:m] = C[k]
             out.x[k], out.status[k], out.iters[k] = solve_dense(
-                H[k] if j == 0 or not shared else None, f[k], rows, bl[k], bu[k], x[k], eps=eps, max_iter=1000,
-                z0=z0[k], scale=False, qp=qp, fresh=j == 0)
+                H[k], f[k], rows, bl[k], bu[k], x[k], eps=eps, max_iter=1000, z0=z0[k], scale=False, qp=qp,
+                fresh=j == 0)
     moved = np.flatnonzero(np.any(out.x != x, axis=1))  # a certificate leaves x as it is: its products hold
     Hr, Cr = Hx.copy(), Cx.copy()
     Hr[moved], Cr[moved] = _mv(H[moved], out.x[moved]), _mv(C[moved], out.x[moved])

@@ -429,26 +429,16 @@ def qp_data(cfg: SimConfig, trace: Trace) -> qp.QP:
     return _qp_data_jit(cfg, trace.s, trace.v_prev, k)
 
 
-def _qp_data_shared(cfg: SimConfig, s, v_prev, k, box=None) -> qp.QP:
-    """``_qp_data`` (``box``: the increment bounds (lo, hi) per QP, or None), but H unbatched where it does not
-    depend on the state (the paper's cost: a constant of the configuration), built and copied once."""
-    def build(s_, v_, k_, *b):
-        return build_qp(cfg, s_, v_, k_, b or None)
-
-    args = (s, v_prev, k) + (() if box is None else tuple(box))
-    try:
-        return jax.vmap(build, out_axes=qp.QP(None, 0, 0, 0, 0, 0, 0))(*args)
-    except ValueError:  # H varies with the state (the attitude cost)
-        return jax.vmap(build)(*args)
+def _qp_data_box(cfg: SimConfig, s, v_prev, k, lo, hi):
+    return jax.vmap(lambda s_, v_, k_, lo_, hi_: build_qp(cfg, s_, v_, k_, (lo_, hi_)))(s, v_prev, k, lo, hi)
 
 
-_qp_data_shared_jit = jax.jit(_qp_data_shared, static_argnames=("cfg",))
+_qp_data_box_jit = jax.jit(_qp_data_box, static_argnames=("cfg",))
 
 
 def qp_data_from_states(cfg: SimConfig, s, v_prev, box=None) -> qp.QP:
     """``qp_data`` from the recorded (steps, 6) poses and MPC states v(k-1) (``Trace.v_prev``) of one
-    run, or (runs, steps, 6) of several: their QPs in one call, run-major (leading axis runs x steps), as
-    NumPy arrays; a constant H is one (n, n) array broadcast to every QP (a read-only view, stride 0).
+    run, or (runs, steps, 6) of several: their QPs in one call, run-major (leading axis runs x steps).
     ``box``: the thrust-aware increment bounds (``ActTrace.u_lo``, ``u_hi``), shaped like s.
     The run count is padded to a power of two, so a few compiled shapes serve any number."""
     s, v_prev = np.asarray(s), np.asarray(v_prev)
@@ -458,10 +448,9 @@ def qp_data_from_states(cfg: SimConfig, s, v_prev, box=None) -> qp.QP:
     pad = np.resize(np.arange(runs), 1 << (runs - 1).bit_length())  # repeats of real runs, sliced off
     k = np.tile(np.arange(steps), pad.size)
     flat = [jnp.asarray(s[pad].reshape(-1, 6)), jnp.asarray(v_prev[pad].reshape(-1, 6)), jnp.asarray(k)]
-    if box is not None:
-        box = tuple(jnp.asarray(np.asarray(a).reshape(-1, steps, 6)[pad].reshape(-1, 6)) for a in box)
-    q = _qp_data_shared_jit(cfg, *flat, box)
-    n_qps = runs * steps
-    H = np.asarray(q.H)
-    H = np.broadcast_to(H, (n_qps, *H.shape)) if H.ndim == 2 else H[:n_qps]
-    return qp.QP(H, *(np.asarray(a)[:n_qps] for a in q[1:]))
+    if box is None:
+        q = _qp_data_jit(cfg, *flat)
+    else:
+        lo, hi = (np.asarray(a).reshape(-1, steps, 6)[pad].reshape(-1, 6) for a in box)
+        q = _qp_data_box_jit(cfg, *flat, jnp.asarray(lo), jnp.asarray(hi))
+    return qp.QP(*(a[:runs * steps] for a in q))

@@ -113,26 +113,6 @@ def test_check_finds_a_planted_error():
     np.testing.assert_allclose(res["err_inf"][4], 1e-3, rtol=1e-3)
 
 
-def test_the_check_keeps_one_hessian_and_gives_the_same_references():
-    """``qp_data_from_states`` gives the paper's constant H once, broadcast (stride 0), and equal to every QP's
-    H of ``qp_data``; ``check_many`` then hands it to ProxSuite once (``update`` keeps it) and its references
-    are those of the same QPs with H copied per QP, bit for bit, also where ProxSuite iterates (every
-    solution moved by 1e-5)."""
-    plant = montecarlo.perturb(FALCON, CFG.param_error, jnp.ones(len(CFG.param_error)))
-    key = montecarlo.seed_keys(KEY, 0).disturbance
-    tr = jax.tree.map(np.asarray, closedloop.simulate(SIM, plant, FALCON, DIST, key))
-    q = closedloop.qp_data_from_states(SIM, tr.s, tr.v_prev)
-    assert q.H.strides[0] == 0 and q.H.shape == (SIM.steps, 60, 60)
-    for a, b in zip(q, closedloop.qp_data(SIM, jax.tree.map(jnp.asarray, tr))):
-        np.testing.assert_array_equal(a, np.asarray(b))
-    x = tr.qp_x + 1e-5 * np.random.default_rng(0).standard_normal(tr.qp_x.shape)
-    shared = check.check_many(q, x, tr.qp_relaxed)
-    copied = check.check_many(q._replace(H=np.ascontiguousarray(q.H)), x, tr.qp_relaxed)
-    assert (shared["ref_iters"] > 0).all()
-    for k in ("x_ref", "ref_iters", "err_inf"):
-        np.testing.assert_array_equal(shared[k], copied[k], err_msg=k)
-
-
 def test_check_runs_in_pieces_keeps_each_error_in_its_run(monkeypatch):
     # the check rebuilds and solves CHECK_RUNS runs at a time (memory); here 1, so runs 0 | 2
     monkeypatch.setattr(mcstudy, "CHECK_RUNS", 1)
