@@ -108,16 +108,12 @@ def reference(H, f, C, l, u, lb, ub, penalty=np.inf, *, x0=None, eps=1e-12, max_
     H, f, C = (np.asarray(a, dtype=np.float64) for a in (H, f, C))
     n, m = f.shape[0], C.shape[0]
     if np.isfinite(penalty):
-        Hx = np.zeros((n + m, n + m))
-        Hx[:n, :n] = H
-        fx = np.concatenate([f, np.full(m, penalty)])
-        I = np.eye(m)
-        Z = np.zeros((m, n))
-        Cx = np.block([[C, -I], [C, I], [Z, I], [np.eye(n), np.zeros((n, m))]])
-        lo = np.concatenate([np.full(m, -BIG), _fin(l), np.zeros(m), _fin(lb)])
-        hi = np.concatenate([_fin(u), np.full(m, BIG), np.full(m, BIG), _fin(ub)])
-        x_init = None if x0 is None else np.concatenate([x0, np.maximum(
-            np.maximum(_fin(l) - C @ x0, C @ x0 - _fin(u)), 0.0)])
+        Hx, fx, Cs, ls, us, lbs, ubs = slack_problem(H, f, C, l, u, lb, ub, penalty)
+        # ProxSuite's rows: the slack problem's, then s >= 0, then the box of x
+        order = np.r_[n:n + m, :n]
+        Cx = np.vstack([Cs, np.eye(n + m)[order]])
+        lo, hi = _fin(np.concatenate([ls, lbs[order]])), _fin(np.concatenate([us, ubs[order]]))
+        x_init = None if x0 is None else np.concatenate([x0, _violations_of_rows(C, l, u, x0)])
         # the slack problem is badly scaled (penalty 1e5 against H ~ 1): a looser target
         x, status, iters = solve_dense(Hx, fx, Cx, lo, hi, x_init, eps=max(eps, slack_eps), max_iter=max_iter)
         return x[:n], status, iters
@@ -141,6 +137,12 @@ def slack_problem(H, f, C, l, u, lb, ub, penalty):
             np.concatenate([lb, np.zeros(m)]), np.concatenate([ub, np.full(m, np.inf)]))
 
 
+def _violations_of_rows(C, l, u, x):
+    """s of the slack problem at x: how far each row's Cx lies outside [l, u]."""
+    Cx = C @ x
+    return np.maximum(np.maximum(_fin(l) - Cx, Cx - _fin(u)), 0.0)
+
+
 def slack_certificate(H, f, C, l, u, lb, ub, penalty, x0) -> bool:
     """Whether x0 is the exact-penalty problem's optimum by ProxSuite's KKT test: the slack problem
     (``slack_problem``) warm-started unscaled at (x0, s0 = the rows' violations) and their active-set
@@ -152,10 +154,8 @@ def slack_certificate(H, f, C, l, u, lb, ub, penalty, x0) -> bool:
     eps = min(CERT_EPS, CERT_X_TOL * float(np.linalg.eigvalsh(H)[0]))
     if eps <= 0:
         return False
-    Cx = C @ x0
-    s0 = np.maximum(np.maximum(_fin(l) - Cx, Cx - _fin(u)), 0.0)
-    _, status, iters = reference(*slack_problem(H, f, C, l, u, lb, ub, penalty), x0=np.concatenate([x0, s0]),
-                                 eps=eps, max_iter=1)
+    x_s = np.concatenate([x0, _violations_of_rows(C, l, u, x0)])
+    _, status, iters = reference(*slack_problem(H, f, C, l, u, lb, ub, penalty), x0=x_s, eps=eps, max_iter=1)
     return status == "PROXQP_SOLVED" and iters == 0
 
 
