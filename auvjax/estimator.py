@@ -70,6 +70,9 @@ class ProcessNoise(NamedTuple):
     q_v: tuple = (1e-3,) * 3 + (1e-5,) * 3  # (m/s^2)^2 s, (rad/s^2)^2 s
     q_b: tuple = ((10.0 * math.pi / 180 / 3600) ** 2 / 1000.0,) * 3  # (rad/s)^2/s: sensors.DEFAULT.gyro.bias_walk^2
     q_c: tuple = (2.5e-4,) * 3  # (m/s)^2/s
+    # not a density: the std (m/s) of a water velocity redrawn at every sampling instant, independent of the
+    # past (the random disturbance of eq. 61; ``redraw_water_noise``); 0 on an axis: no redraw there
+    redraw: tuple = (0.0,) * 3
 
 
 def angular_noise(q: ProcessNoise, k: float) -> ProcessNoise:
@@ -85,6 +88,28 @@ def matched_water_noise(q: ProcessNoise, dist, T: float) -> ProcessNoise:
     velocity every period T with std sigma_i, so the filter lets c move by sigma_i per period, q_c,i =
     sigma_i^2 / T, where that is above q's own (the current and the wave are slow: q's q_c covers them)."""
     return q._replace(q_c=tuple(max(float(a), float(sd) ** 2 / T) for a, sd in zip(q.q_c, dist.random_std)))
+
+
+def redraw_water_noise(q: ProcessNoise, dist) -> ProcessNoise:
+    """q with the water velocity modelled as the random disturbance alone (eq. 61): at every sampling instant
+    c is redrawn, mean 0 and std sigma_i, independent of the past (``redraw_water``). The slow parts (the
+    current of eq. 62, the wave of eq. 63) are not in this model: a ``dist`` with either is refused."""
+    if any(dist.current) or any(dist.wave_amp):
+        raise ValueError("the redraw model is of the random disturbance alone (eq. 61); this one has a current "
+                         "or a wave")
+    return q._replace(redraw=tuple(float(sd) for sd in dist.random_std))
+
+
+def redraw_water(est: EstState, std) -> EstState:
+    """The filter at a redraw of the water velocity (``ProcessNoise.redraw``): on each axis with std > 0, c's
+    mean 0, its variance std^2, its covariance with every other state 0 (a fresh independent draw)."""
+    x, P = est
+    for i, sd in enumerate(std):
+        if sd > 0:
+            j = CURRENT.start + i
+            x = x.at[j].set(0.0)
+            P = P.at[j, :].set(0.0).at[:, j].set(0.0).at[j, j].set(float(sd) ** 2)
+    return EstState(x, P)
 
 
 class InitStd(NamedTuple):

@@ -100,7 +100,10 @@ class Tick:
     def tick(self, e: State, s, v, tau, j):
         """After sample j (true state s, v at its end; wrench tau held over it): predict, measure, update."""
         cfg = self.cfg
-        est = estimator.predict(e.est, tau, self.nominal_p, cfg.h, self.q)
+        est = e.est
+        if any(self.q.redraw):  # the water is redrawn at the sampling instant, before sample 0 (eq. 61)
+            est = jax.tree.map(lambda a, b: jnp.where(j == 0, a, b), estimator.redraw_water(est, self.q.redraw), est)
+        est = estimator.predict(est, tau, self.nominal_p, cfg.h, self.q)
         n = self.n0 + j + 1
         meas, sens = sensors.measure(cfg, e.sens, s, v, jax.random.fold_in(self.key, SENSOR_KEY), n, self.d)
         est = estimator.update(est, meas, cfg)

@@ -46,7 +46,9 @@ def build_parser():
     cli.add_study_options(p, ("trajectory", "disturbance", "loss_threshold", "qp_iters", "steps"))
     p.add_argument("--water-noise", default="default",
                    help="the filter's water-velocity process noise: default (estimator.ProcessNoise, a slow "
-                        "current) or matched (to the random disturbance's redraw every period, sigma^2 / T)")
+                        "current), matched (a random walk of sigma^2 / T, matched to the random disturbance's "
+                        "redraw every period) or redraw (the water redrawn at each sampling instant, mean 0 and "
+                        "std sigma, as the random disturbance (61) alone draws it)")
     p.add_argument("--batch-size", type=int, default=64, help="seeds per compiled vmapped batch")
     p.add_argument("--check", type=int, default=0, help="seeds per point whose MPC (and allocation) QPs ProxSuite "
                                                         "checks")
@@ -67,7 +69,10 @@ def validate(a):
     levels = cli.name_list("--sensing", a.sensing)
     acts = cli.name_list("--actuators", a.actuators, cli.ACTUATORS)
     cli.choice("--allocation", a.allocation, cli.ALLOCATIONS)
-    cli.choice("--water-noise", a.water_noise, ("default", "matched"))
+    cli.choice("--water-noise", a.water_noise, ("default", "matched", "redraw"))
+    if a.water_noise == "redraw" and set(a.disturbance.split("+")) != {"random"}:
+        raise cli.UsageError(f"--water-noise redraw models the random disturbance alone (eq. 61), got "
+                             f"--disturbance {a.disturbance}")
     for v in vehicles:  # each vehicle's [thrusters] table and each sensing level, through the shared checks
         for act in acts:
             for s in levels:
@@ -122,6 +127,8 @@ def main(argv=None):
         if args.water_noise == "matched":
             T = cfgs[vehicles[0], acts[0]].sim.mpc.T
             est_noise = estimator.matched_water_noise(estimator.ProcessNoise(), dist, T)
+        elif args.water_noise == "redraw":
+            est_noise = estimator.redraw_water_noise(estimator.ProcessNoise(), dist)
         pts = sensingstudy.points(vehicles, controllers, acts, levels)
         for pt in pts:  # every point's closed loop is built (and refused) before anything is written
             try:

@@ -86,7 +86,9 @@ def test_bad_input_writes_nothing(tmp_path, capsys):
     bad.write_text("[sensors]\ncontrol_rate = 10.0\n" + "".join(f"[sensors.{s}]\nrate = 10.0\n" for s in
                                                                 ("ahrs", "gyro", "depth")))
     for argv, needle in ((["--sensing", "perfect,noisy"], "--sensing"), (["--actuators", "ideal,magic"], "--actuators"),
-                         (["--sensing", str(bad), "--actuators", "thrusters", "--vehicles", "falcon"], "control_rate")):
+                         (["--sensing", str(bad), "--actuators", "thrusters", "--vehicles", "falcon"], "control_rate"),
+                         (["--water-noise", "redraw", "--disturbance", "random+current"], "--water-noise redraw"),
+                         (["--water-noise", "often"], "--water-noise")):
         with pytest.raises(SystemExit) as e:
             _script().main(argv + ["--out", str(out)])
         assert e.value.code == 2 and needle in capsys.readouterr().err
@@ -107,3 +109,55 @@ def test_matched_water_noise_by_hand():
     cfg = montecarlo.MCConfig(sim=closedloop.SimConfig(plant="dynamic", n_steps=12))
     c = sensingstudy.configure(cfg, sensingstudy.Point("falcon", "dob", "ideal", "default"), m)
     assert c.sim.est_noise == m and c.sim.sensed
+
+
+def test_redraw_water_noise_and_reset_by_hand():
+    """--water-noise redraw: the filter's c is reset at every sampling instant to mean 0, variance sigma_i^2
+    and no covariance with the other states, on the axes the random disturbance redraws (0.4, 0.3, 0.2 m/s);
+    refused with a current or a wave; the rest of q unchanged; and the sensing tick applies the reset before
+    sample 0 only."""
+    import jax.numpy as jnp
+
+    from auvjax import estimator, sensors
+
+    q = estimator.ProcessNoise()
+    r = estimator.redraw_water_noise(q, disturbances.PAPER["random"])
+    assert r.redraw == (0.4, 0.3, 0.2) and r._replace(redraw=q.redraw) == q
+    for spec in ("random+current", "random+wave", "current"):
+        with pytest.raises(ValueError, match="random disturbance alone"):
+            estimator.redraw_water_noise(q, disturbances.parse(spec))
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(18, 18))
+    P = A @ A.T / 18 + 0.1 * np.eye(18)
+    x = rng.normal(size=18)
+    est = estimator.redraw_water(estimator.EstState(jnp.asarray(x), jnp.asarray(P)), (0.4, 0.0, 0.2))
+    x1, P1 = np.asarray(est.x), np.asarray(est.P)
+    c = [15, 17]  # the axes redrawn; axis 16 (std 0) is left as it was
+    keep = [i for i in range(18) if i not in c]
+    np.testing.assert_array_equal(x1[keep], x[keep])
+    np.testing.assert_array_equal(x1[c], 0.0)
+    np.testing.assert_array_equal(P1[np.ix_(keep, keep)], P[np.ix_(keep, keep)])
+    np.testing.assert_array_equal(P1[np.ix_(c, c)], np.diag([0.4**2, 0.2**2]))
+    np.testing.assert_array_equal(P1[np.ix_(c, keep)], 0.0)
+    np.testing.assert_array_equal(P1, P1.T)
+    assert np.linalg.eigvalsh(P1).min() > 0
+
+    cfg = sensors.DEFAULT
+    e = sensing.State(estimator.EstState(jnp.asarray(x), jnp.asarray(P)), sensors.init(cfg, jax.random.key(1)))
+    s, v, tau, d = jnp.zeros(6), jnp.full(6, 0.1), jnp.full(6, 5.0), jnp.asarray([0.1, -0.2, 0.05])
+
+    def tick(qn, j):
+        t = sensing.Tick(cfg, montecarlo.FALCON, qn, jax.random.key(2), d, jnp.asarray(40))
+        return t.tick(e, s, v, tau, jnp.asarray(j))[0].est
+
+    for j in (0, 1):
+        plain, redrawn = tick(q, j), tick(r, j)
+        if j:  # mid-period: the same filter as without the redraw
+            np.testing.assert_array_equal(np.asarray(redrawn.P), np.asarray(plain.P))
+        else:  # before sample 0: the reset, then the same predict and update
+            e0 = e._replace(est=estimator.redraw_water(e.est, r.redraw))
+            t = sensing.Tick(cfg, montecarlo.FALCON, q, jax.random.key(2), d, jnp.asarray(40))
+            ref = t.tick(e0, s, v, tau, jnp.asarray(0))[0].est
+            np.testing.assert_array_equal(np.asarray(redrawn.P), np.asarray(ref.P))
+            assert not np.allclose(np.asarray(redrawn.P), np.asarray(plain.P))
