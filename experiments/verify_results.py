@@ -139,7 +139,7 @@ def slices(seeds: int) -> list[Slice]:
             if "perfect" in levels and level != "perfect":  # its empty filter columns make the table's floats
                 level = f"perfect,{level}"
             point = ("--vehicles", _first(opts, "vehicles"), "--controllers", _first(opts, "controllers"),
-                     "--sensing", level)
+                     "--sensing", level, "--check", str(min(int(opts.get("check", 0)), seeds)))  # within the slice
             out.append(Slice(folder, tool, f"{_first(opts, 'vehicles')}, {_first(opts, 'controllers')}, {level}, "
                              f"{seeds} seeds", common + point,
                              (Table(per_seed, "per_seed.csv", ("vehicle", "controller", "actuators", "sensing",
