@@ -308,16 +308,17 @@ def _advance_sensed(cfg: SimConfig, ctx: controllers.Context, key, carry: Carry,
     n_s = sensing.samples(cfg.sensing, ctx.T, cfg.substeps)
     sense = sensing.Tick(cfg.sensing, ctx.nominal_p, cfg.est_noise, key, ctx.d, k * n_s)
     s_hat = carry.sense.est.s
+    e0 = sense.start(carry.sense)
     wrench, observe = _law(cfg, ctx)
     z = cfg.controller.z0(ctx)
     st1, rec = None, None
     if cfg.actuators is None:
         s1, v1, z1, e1, (_, drops) = sensing.period(ctx.plant_p, ctx.T, cfg.substeps, n_s, wrench, observe,
-                                                    s=carry.s, v=carry.v, z=z, sense=sense, e=carry.sense, d=ctx.d)
+                                                    s=carry.s, v=carry.v, z=z, sense=sense, e=e0, d=ctx.d)
     else:
         s1, v1, z1, st1, per, e1, drops = actuators.period(cfg.actuators, ctx.plant_p, ctx.T, cfg.substeps, wrench,
                                                            observe, s=carry.s, v=carry.v, z=z, st=carry.act, d=ctx.d,
-                                                           t0=t, sense=sense, e=carry.sense)
+                                                           t0=t, sense=sense, e=e0)
         rec = _act_record(cfg, carry, per, box)
     out = sensing.record(e1, s1, v1, ctx.d, s_hat, drops)
     return s1, v1, cfg.controller.dhat_of(ctx, e1.est.v, z1), st1, rec, e1, out

@@ -7,7 +7,9 @@ see the filter's estimate (s_hat, v_hat), not the plant's state; the wrench is h
 (zero-order hold) while the plant integrates; then the filter predicts over the sample with that wrench
 (thrusters on: the delivered wrench the controller's model of the thrusters predicts) and the sensors
 measure the true state at the end of the sample, which the filter takes in (``Tick.tick``). The MPC at
-the sampling instant uses the estimate, already updated with that instant's samples.
+the sampling instant uses the estimate, already updated with that instant's samples. Where the filter models the
+water as redrawn each period (``ProcessNoise.redraw``), ``Tick.start`` resets its water velocity at the
+instant, before sample 0.
 
 Ticks: the sample j of period k ends at tick n = k T / h + j + 1, the tick index handed to
 ``sensors.measure``. Tick 0 is not sampled: the filter starts from its prior (``estimator.init`` with one
@@ -97,13 +99,17 @@ class Tick:
         """What the controller sees: (s_hat, v_hat)."""
         return e.est.s, e.est.v
 
+    def start(self, e: State) -> State:
+        """The stage at the sampling instant, before sample 0: the water velocity redrawn (eq. 61) where the
+        filter models the redraw (``ProcessNoise.redraw``); otherwise e as it is."""
+        if not any(self.q.redraw):
+            return e
+        return e._replace(est=estimator.redraw_water(e.est, self.q.redraw))
+
     def tick(self, e: State, s, v, tau, j):
         """After sample j (true state s, v at its end; wrench tau held over it): predict, measure, update."""
         cfg = self.cfg
-        est = e.est
-        if any(self.q.redraw):  # the water is redrawn at the sampling instant, before sample 0 (eq. 61)
-            est = jax.tree.map(lambda a, b: jnp.where(j == 0, a, b), estimator.redraw_water(est, self.q.redraw), est)
-        est = estimator.predict(est, tau, self.nominal_p, cfg.h, self.q)
+        est = estimator.predict(e.est, tau, self.nominal_p, cfg.h, self.q)
         n = self.n0 + j + 1
         meas, sens = sensors.measure(cfg, e.sens, s, v, jax.random.fold_in(self.key, SENSOR_KEY), n, self.d)
         est = estimator.update(est, meas, cfg)

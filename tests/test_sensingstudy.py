@@ -114,8 +114,8 @@ def test_matched_water_noise_by_hand():
 def test_redraw_water_noise_and_reset_by_hand():
     """--water-noise redraw: the filter's c is reset at every sampling instant to mean 0, variance sigma_i^2
     and no covariance with the other states, on the axes the random disturbance redraws (0.4, 0.3, 0.2 m/s);
-    refused with a current or a wave; the rest of q unchanged; and the sensing tick applies the reset before
-    sample 0 only."""
+    refused with a current or a wave; the rest of q unchanged; and the sensing stage applies the reset at the
+    sampling instant (``Tick.start``), not in its samples."""
     import jax.numpy as jnp
 
     from auvjax import estimator, sensors
@@ -147,17 +147,19 @@ def test_redraw_water_noise_and_reset_by_hand():
     e = sensing.State(estimator.EstState(jnp.asarray(x), jnp.asarray(P)), sensors.init(cfg, jax.random.key(1)))
     s, v, tau, d = jnp.zeros(6), jnp.full(6, 0.1), jnp.full(6, 5.0), jnp.asarray([0.1, -0.2, 0.05])
 
-    def tick(qn, j):
+    def tick(qn, j, e=e):
         t = sensing.Tick(cfg, montecarlo.FALCON, qn, jax.random.key(2), d, jnp.asarray(40))
         return t.tick(e, s, v, tau, jnp.asarray(j))[0].est
 
-    for j in (0, 1):
+    def start(qn):
+        return sensing.Tick(cfg, montecarlo.FALCON, qn, jax.random.key(2), d, jnp.asarray(40)).start(e)
+
+    assert start(q) is e  # no redraw modelled: the stage as it was
+    e0 = start(r)  # at the sampling instant, before sample 0: the reset
+    np.testing.assert_array_equal(np.asarray(e0.est.P), np.asarray(estimator.redraw_water(e.est, r.redraw).P))
+    np.testing.assert_array_equal(np.asarray(e0.est.x), np.asarray(estimator.redraw_water(e.est, r.redraw).x))
+    for j in (0, 1):  # the samples themselves: the same filter with and without the redraw
         plain, redrawn = tick(q, j), tick(r, j)
-        if j:  # mid-period: the same filter as without the redraw
-            np.testing.assert_array_equal(np.asarray(redrawn.P), np.asarray(plain.P))
-        else:  # before sample 0: the reset, then the same predict and update
-            e0 = e._replace(est=estimator.redraw_water(e.est, r.redraw))
-            t = sensing.Tick(cfg, montecarlo.FALCON, q, jax.random.key(2), d, jnp.asarray(40))
-            ref = t.tick(e0, s, v, tau, jnp.asarray(0))[0].est
-            np.testing.assert_array_equal(np.asarray(redrawn.P), np.asarray(ref.P))
-            assert not np.allclose(np.asarray(redrawn.P), np.asarray(plain.P))
+        np.testing.assert_array_equal(np.asarray(redrawn.P), np.asarray(plain.P))
+        np.testing.assert_array_equal(np.asarray(redrawn.x), np.asarray(plain.x))
+    assert not np.allclose(np.asarray(tick(r, 0, e0).P), np.asarray(tick(r, 0).P))
