@@ -51,9 +51,10 @@ def test_compare_counts_identical_rows_and_names_the_first_difference(tmp_path):
     assert vr.compare(str(a), str(b), ("seed",)) == (0, 0, "header differs")
 
 
-def test_quick_reproduces_the_main_job_and_the_margin_table(tmp_path, capsys):
+def test_quick_reproduces_the_main_job_and_the_margin_table(tmp_path, capsys, shipped_compiler):
     """The cheap slices: the main job's first 2 seeds (every QP checked) and the real-hardware margin.csv
-    from its runs, byte for byte; the report says so per file."""
+    from its runs, byte for byte, compiled as a user's run is (``shipped_compiler``); the report says so
+    per file."""
     out = tmp_path / "report.csv"
     assert vr.main(["--quick", "--out", str(out)]) == 0
     rep = pd.read_csv(out)
