@@ -173,8 +173,9 @@ def test_public_steps_give_solves_answer(batch):
         np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=0, atol=1e-12,
                                    err_msg=name)
     assert bool(b.polished) and int(b.iters) == s.iters  # the whole schedule ran, a polish was accepted
-    r = jax.jit(qp.run, static_argnums=1)(q, SETTINGS, warm)
-    np.testing.assert_array_equal(np.asarray(r.x), np.asarray(_solve(q, SETTINGS, warm).x))
+    # run is solve: the same program (compared as jaxprs, so that it needs no compile of its own)
+    assert str(jax.make_jaxpr(qp.run, static_argnums=1)(q, SETTINGS, warm)) == \
+        str(jax.make_jaxpr(qp.solve, static_argnums=1)(q, SETTINGS, warm))
     assert [int(c) for c in qp.Status] == [qp.SOLVED, qp.MAX_ITER, qp.RELAXED, qp.INFEASIBLE]
     assert all(qp.Status(c).message == qp.MESSAGES[c] for c in qp.Status)
     assert qp.Status(int(res.status[0])) is qp.Status.SOLVED and qp.STATUS_NAMES[qp.RELAXED] == "relaxed"
