@@ -162,7 +162,7 @@ def study_batch_size(n_seeds: int, batch_size: int, vector_width: int, n_devices
 
 def run_study(cfg: MCConfig, dist: DisturbanceParams, base_key, seed_start: int, n_seeds: int, batch_size: int,
               n_check: int, store, *, saved=(), k_paths: int = 3, process_id: int = 0, num_processes: int = 1,
-              progress=None) -> Study:
+              progress=None, fractions=None) -> Study:
     """Seeds ``seed_start`` .. ``seed_start + n_seeds - 1`` through ``run_batch_sharded`` in batches,
     each loaded from ``store`` (keys in ``saved``) or computed, the QPs of its first ``n_check`` seeds
     (diverged ones excepted) checked against ProxSuite (``check_runs``), and saved
@@ -178,6 +178,8 @@ def run_study(cfg: MCConfig, dist: DisturbanceParams, base_key, seed_start: int,
         process_id, num_processes: with ``jax.distributed``, each process runs every
             num_processes-th batch; the batches are then gathered on every process.
         progress: called with each batch's number of real seeds.
+        fractions: ``montecarlo.error_sizes(cfg.param_error)`` to run the batches with the error sizes traced
+            (the same rows; ``nominal_run`` then needs no compile of its own), or None.
 
     Returns:
         ``Study``.
@@ -192,7 +194,8 @@ def run_study(cfg: MCConfig, dist: DisturbanceParams, base_key, seed_start: int,
 
     def compute(bt):
         tb = time.time()
-        res = jax.tree.map(np.asarray, montecarlo.run_batch_sharded(cfg, dist, base_key, jnp.asarray(bt.seeds)))
+        res = jax.tree.map(np.asarray, montecarlo.run_batch_sharded(cfg, dist, base_key, jnp.asarray(bt.seeds),
+                                                                            fractions=fractions))
         first.append(time.time() - tb)
         b = seed_batch(res, bt.seeds, bt.n, steps, n_bins)
         if bt.key == seed_start and bt.n >= k_paths:
@@ -222,6 +225,22 @@ def run_study(cfg: MCConfig, dist: DisturbanceParams, base_key, seed_start: int,
             {lo: runstore.flatten(b) for lo, b in done.items()}).items()}  # every process's batches, on every process
     return Study([done[lo] for lo in sorted(done)], first[0] if first else None, n_loaded, paths[0] if paths else None,
                  float(sum(checked)))
+
+
+def nominal_run(cfg: MCConfig, base_key, size: int, fractions=None):
+    """The nominal vehicle without disturbance through a study's own batch program (``run_study`` with these
+    ``size`` and ``fractions``, so nothing new to compile): every lane runs it (error sizes 0, the disturbance
+    zero), lane 0 is kept. Returns (t, s, cte) over the steps, or None with sensing on, whose batches record
+    the filter's estimate, not the pose."""
+    if cfg.sim.sensed:
+        return None
+    zero = None if fractions is None else jnp.zeros_like(fractions)
+    seeds, _ = next(montecarlo.batches(0, 1, size))  # the study's batch shape and dtype
+    res = montecarlo.run_batch_sharded(cfg, DisturbanceParams(), base_key, jnp.asarray(seeds), fractions=zero)
+    s = np.asarray(res.s[0])
+    t = np.arange(s.shape[0]) * cfg.sim.mpc.T
+    pd = np.asarray(jax.vmap(cfg.sim.trajectory)(jnp.asarray(t)))
+    return t, s, np.asarray(metrics.cross_track_error(jnp.asarray(s[:, :3]), jnp.asarray(pd)))
 
 
 def seed_table(batches, names):

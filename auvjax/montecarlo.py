@@ -98,6 +98,12 @@ def draw_scales(key, param_error, fractions=None) -> jax.Array:
     return jnp.concatenate([1.0 + e[:n_rel] * u, e[n_rel:] * u_off])
 
 
+def error_sizes(param_error):
+    """``param_error``'s sizes as the traced ``fractions`` of ``run_batch`` (the draws and rows are the static
+    sizes' bit for bit): one program then also runs the nominal vehicle (sizes 0). None without errors."""
+    return jnp.asarray([frac for _, frac in param_error]) if param_error else None
+
+
 def perturb(p: VehicleParams, param_error, scales) -> VehicleParams:
     """The plant of one draw: each coefficient times its scale, then each offset added to its centre."""
     names = [name for name, _ in param_error]

@@ -130,9 +130,10 @@ def main(argv=None):
     bar = tqdm(total=args.seeds if args.num_processes == 1 else None, unit="seed", disable=args.quiet or not lead,
                desc="seeds", smoothing=0.1)
     t0 = time.time()
+    fractions = montecarlo.error_sizes(perr)  # traced: the figures' nominal run reuses the batches' program
     st = mcstudy.run_study(cfg, dist, key, args.seed_start, args.seeds, args.batch_size, n_check, store,
                               saved=store.completed() if out_state.resume else (), process_id=args.process_id,
-                              num_processes=args.num_processes, progress=bar.update)
+                              num_processes=args.num_processes, progress=bar.update, fractions=fractions)
     bar.close()
     if not lead:
         return 0
@@ -151,7 +152,8 @@ def main(argv=None):
     if cte_time is not None:
         io.write_csv(cte_time, os.path.join(args.out, "cte_time.csv"))
     io.write_json(config, os.path.join(args.out, "config.json"))
-    write_traces_and_figures(args, cfg, dist, key, st.paths_s, per_seed[~per_seed.lost], cte_time)
+    size = mcstudy.study_batch_size(args.seeds, args.batch_size, cfg.vector_width, len(jax.local_devices()))
+    write_traces_and_figures(args, cfg, dist, key, st.paths_s, per_seed[~per_seed.lost], cte_time, size, fractions)
     store.finish()
     report(args, summary, per_seed, qp_check, wall, st)
     return 0
@@ -169,13 +171,14 @@ def start_jax(args):
     return jax
 
 
-def write_traces_and_figures(args, cfg, dist, key, paths_s, kept, cte_time):
-    """traces.npz (--save-traces) and the figures: the error band, the histograms, the first seeds' paths."""
+def write_traces_and_figures(args, cfg, dist, key, paths_s, kept, cte_time, size, fractions):
+    """traces.npz (--save-traces) and the figures: the error band with the nominal run (``mcstudy.nominal_run``:
+    the batches' program, batches of ``size`` with ``fractions``), the histograms, the first seeds' paths."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from auvjax import closedloop, disturbances, io, montecarlo
+    from auvjax import closedloop, disturbances, io, mcstudy, montecarlo
 
     k_paths = min(3, args.seeds)
     if args.save_traces > 0 or (not args.no_figures and paths_s is None):  # a resumed first batch has no poses
@@ -192,11 +195,15 @@ def write_traces_and_figures(args, cfg, dist, key, paths_s, kept, cte_time):
     from auvjax import plots
 
     sim, vehicle, traj = cfg.sim, cfg.vehicle, cfg.sim.trajectory
-    nominal = jax.tree.map(np.asarray, closedloop.simulate(sim, vehicle, vehicle, disturbances.DisturbanceParams()))
+    nominal = mcstudy.nominal_run(cfg, key, size, fractions)
+    if nominal is None:  # sensing on: the one-seed closed loop, which records the true pose
+        tr = jax.tree.map(np.asarray, closedloop.simulate(sim, vehicle, vehicle, disturbances.DisturbanceParams()))
+        nominal = tr.t, tr.s, tr.cte
+    t, _, nominal_cte = nominal
     q = None if cte_time is None else cte_time[["cte_p05_m", "cte_p50_m", "cte_p95_m"]].to_numpy()
-    plots.mc_cte_band(nominal.t, q, nominal.cte, f"{len(kept)} seeds", os.path.join(args.out, "cte_time.png"))
+    plots.mc_cte_band(t, q, nominal_cte, f"{len(kept)} seeds", os.path.join(args.out, "cte_time.png"))
     plots.mc_histograms(kept, os.path.join(args.out, "cte_hist.png"))
-    ref = np.asarray(jax.vmap(traj)(jnp.asarray(nominal.t)))
+    ref = np.asarray(jax.vmap(traj)(jnp.asarray(t)))
     plots.paths_3d({f"seed {args.seed_start + i}": {"s": paths_s[i]} for i in range(k_paths)}, ref,
                    ", ".join([traj.name, f"{args.plant} plant"]
                              + ([f"{args.controller} controller"] if args.controller != "paper" else [])

@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from auvjax import check, cli, closedloop, disturbances, mcstudy, metrics, montecarlo
+from auvjax import check, cli, closedloop, disturbances, mcstudy, metrics, montecarlo, sensors
 from auvjax.params import FALCON
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -80,6 +80,30 @@ def test_batched_engine_equals_core_loop_seed_by_seed(ref8):
         np.testing.assert_allclose(np.asarray(tr.s), ref8["s"][seed], rtol=0, atol=1e-9)
         st = closedloop.metrics.stats(tr.cte, tr.t)
         np.testing.assert_allclose(float(st.mean), ref8["cte_mean"][seed], rtol=1e-9)
+
+
+def test_traced_error_sizes_give_the_same_rows_and_the_nominal_run(ref8):
+    """The main job's batches take the error sizes traced (``montecarlo.error_sizes``): its rows are the
+    static sizes' bit for bit. The same compiled program with sizes 0 and no disturbance
+    (``mcstudy.nominal_run``, the band figure's line) is the nominal vehicle's undisturbed closed loop:
+    poses and errors equal ``closedloop.simulate``'s to 1e-12 m (two programs, one of them mapped over
+    the lanes, round differently: measured 6e-14 m over the whole dynamic raster). With sensing on the
+    batches record the estimate, so there is no such run (None)."""
+    fr = montecarlo.error_sizes(CFG.param_error)
+    assert montecarlo.error_sizes(()) is None and fr.tolist() == [0.2] * len(CFG.param_error)
+    res = montecarlo.run_batch(CFG, DIST, KEY, jnp.arange(3), fr)
+    for f in FIELDS:
+        np.testing.assert_array_equal(np.asarray(getattr(res, f)), ref8[f][:3], err_msg=f)
+    t, s, cte = mcstudy.nominal_run(CFG, KEY, 3, fr)
+    plant = montecarlo.perturb(FALCON, CFG.param_error, jnp.ones(len(CFG.param_error)))  # FALCON, as arrays
+    tr = closedloop.simulate(SIM, plant, FALCON, disturbances.DisturbanceParams(),
+                             montecarlo.seed_keys(KEY, 0).disturbance)
+    np.testing.assert_allclose(t, np.asarray(tr.t), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(s, np.asarray(tr.s), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(cte, np.asarray(tr.cte), rtol=0, atol=1e-12)
+    assert np.abs(s - ref8["s"][0]).max() > 1e-3  # seed 0 itself (errors and disturbance) is another run
+    sensed = montecarlo.MCConfig(sim=dataclasses.replace(SIM, sensing=sensors.DEFAULT), param_error=CFG.param_error)
+    assert mcstudy.nominal_run(sensed, KEY, 3, fr) is None
 
 
 def test_draws_are_uniform_within_the_spec(ref8):
