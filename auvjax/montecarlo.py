@@ -99,8 +99,9 @@ def draw_scales(key, param_error, fractions=None) -> jax.Array:
 
 
 def error_sizes(param_error):
-    """``param_error``'s sizes as the traced ``fractions`` of ``run_batch`` (the draws and rows are the static
-    sizes' bit for bit): one program then also runs the nominal vehicle (sizes 0). None without errors."""
+    """``param_error``'s sizes as the traced ``fractions`` of ``run_batch``: the same draws and, on the main
+    job's runs, the same rows bit for bit (tests/test_montecarlo.py); one program then also runs the nominal
+    vehicle (sizes 0). None without errors."""
     return jnp.asarray([frac for _, frac in param_error]) if param_error else None
 
 

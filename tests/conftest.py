@@ -13,8 +13,8 @@ USER_XLA_FLAGS = os.environ.get("XLA_FLAGS")  # what a CLI started by a user wou
 # XLA:CPU's legacy fusion emitter instead of its MLIR fusion emitters: about a fifth less compile time,
 # which is most of the suite's time (docs/performance.md#the-test-suite). The numbers agree to rounding,
 # not bit for bit (on the main job's 1,000 seeds, 135 rows differ, by at most 1e-13 m), so the CLIs keep
-# XLA's default, and the tests that compare a CLI's rows with the committed files byte for byte start
-# it with ``shipped_compiler``. The bit-for-bit tests between two runs compare programs compiled alike.
+# XLA's default, and a test that compares a CLI's rows with the committed files byte for byte starts the
+# CLI with ``shipped_compiler``. The bit-for-bit tests between two runs compare programs compiled alike.
 # The flag is known to the jaxlib this project pins (constraints.txt); another jaxlib may reject it.
 LEGACY_EMITTER = "--xla_cpu_use_fusion_emitters=false"
 if version("jaxlib").startswith("0.10.") and "xla_cpu_use_fusion_emitters" not in (USER_XLA_FLAGS or ""):
