@@ -10,6 +10,7 @@ disturbance. Two things in them are read, not printed (docs/reproduction.md has 
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 
 import numpy as np
@@ -151,9 +152,14 @@ TRAJECTORIES = ("raster", "sinusoid")  # Table 2, Table 3
 WINDOWS = {"t>5": True, "t>=5": False}  # the windows compared: metrics.stats(strict=...)
 
 
+WORKERS = 2  # table runs (or percentile trajectories) compiled and run at once: each keeps about one core busy
+
+
 def run_tables(readings, plants, seed: int = 0, steps=None, controller: str = "paper", vehicle: str = "falcon",
-               check: bool = True, *, on_traces=None, progress=None):
-    """Tables 2-3: every trajectory x disturbance x plant under each reading of the bounds.
+               check: bool = True, *, on_traces=None, progress=None, workers: int = WORKERS):
+    """Tables 2-3: every trajectory x disturbance x plant under each reading of the bounds. The runs are
+    compiled and run ``workers`` at a time on threads (each its own program: the same bits in any order);
+    their rows, checks and ``on_traces`` follow in job order on this thread.
 
     Args:
         readings: names of ``READINGS`` (the first is the default reading: the float32 runs use it).
@@ -162,27 +168,41 @@ def run_tables(readings, plants, seed: int = 0, steps=None, controller: str = "p
         check: every QP solved again by ProxSuite (float64 runs, and the raster in float32).
         on_traces: called as on_traces(cfg, traces, traj, plant, reading) after each float64 run (figures).
         progress: wraps the list of runs (e.g. tqdm).
+        workers: runs at once (1: one after another).
 
     Returns:
         (table rows under t > 5 s, rows under both ``WINDOWS`` with the time of each maximum, check rows).
     """
-    from auvjax import check as reference
-
     jobs = [(t, p, r, "float64") for r in readings for t in TRAJECTORIES for p in plants]
     if check:
         jobs += [("raster", p, readings[0], "float32") for p in plants]
     rows, by_window, checks = [], [], []
-    for traj, plant, reading, dtype in (progress or list)(jobs):
-        cfg, traces = run_table(traj, plant, reading, dtype, seed, steps, controller, vehicle)
-        if dtype == "float64":
-            for d, tr in traces.items():
-                for window, strict in WINDOWS.items():
-                    r = table_row(traj, d, plant, reading, tr, strict)
-                    by_window.append(dict(r, window=window))
-                    if strict:
-                        rows.append({k: v for k, v in r.items() if k != "t_max_s"})
-            if on_traces is not None:
-                on_traces(cfg, traces, traj, plant, reading)
-        if check:
-            checks += check_rows(cfg, traces, traj, plant, reading, dtype, reference.TOLERANCE[dtype])
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(run_table, *job, seed, steps, controller, vehicle) for job in jobs]
+        try:
+            for job, future in zip((progress or list)(jobs), futures):
+                _tables_of(job, future.result(), rows, by_window, checks, check, on_traces)
+        except BaseException:  # an error or an interrupt: the runs not started are not started
+            for future in futures:
+                future.cancel()
+            raise
     return rows, by_window, checks
+
+
+def _tables_of(job, run, rows, by_window, checks, check, on_traces) -> None:
+    """One run's table rows, checks and ``on_traces`` call (``run_tables``)."""
+    from auvjax import check as reference
+
+    traj, plant, reading, dtype = job
+    cfg, traces = run
+    if dtype == "float64":
+        for d, tr in traces.items():
+            for window, strict in WINDOWS.items():
+                r = table_row(traj, d, plant, reading, tr, strict)
+                by_window.append(dict(r, window=window))
+                if strict:
+                    rows.append({k: v for k, v in r.items() if k != "t_max_s"})
+        if on_traces is not None:
+            on_traces(cfg, traces, traj, plant, reading)
+    if check:
+        checks += check_rows(cfg, traces, traj, plant, reading, dtype, reference.TOLERANCE[dtype])

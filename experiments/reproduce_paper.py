@@ -21,6 +21,7 @@ figures and the percentiles use it). Writes, in --out:
 
 from __future__ import annotations
 
+import concurrent.futures
 import os
 import sys
 import time
@@ -100,10 +101,11 @@ def main(argv=None):
         io.write_csv(pd.DataFrame(checks), os.path.join(args.out, "qp_check.csv"))
     pct = None
     if args.percentile_seeds:
-        per_seed = {traj: reproduction.per_seed_random(traj, args.readings[0], args.percentile_seeds,
-                                                       args.steps, args.controller, quiet=args.quiet,
-                                                       vehicle=args.vehicle)
-                    for traj in TABLES}
+        with concurrent.futures.ThreadPoolExecutor(max_workers=reproduction.WORKERS) as pool:  # one per trajectory
+            per_seed = dict(zip(TABLES, pool.map(
+                lambda traj: reproduction.per_seed_random(traj, args.readings[0], args.percentile_seeds, args.steps,
+                                                          args.controller, quiet=args.quiet, vehicle=args.vehicle),
+                TABLES)))
         pct = reproduction.percentile_table(per_seed, args.percentile_seeds)
         io.write_csv(pct, os.path.join(args.out, "paper_percentiles.csv"))
         if not args.no_figures:
