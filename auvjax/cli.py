@@ -49,7 +49,8 @@ the option's name):
   ``defaults(parser) -> dict``
 - ``warn(message)``: an end-of-run warning line on stderr (the run still exits 0)
 - ``compilation_cache()``: before JAX starts, JAX's persistent compilation cache on in ``cache_dir()``
-  ($XDG_CACHE_HOME/auvjax/jax or ~/.cache/auvjax/jax; JAX_COMPILATION_CACHE_DIR wins), off with AUVJAX_NO_CACHE=1
+  ($XDG_CACHE_HOME/auvjax/jax or ~/.cache/auvjax/jax; JAX_COMPILATION_CACHE_DIR wins), off with AUVJAX_NO_CACHE=1;
+  ``compile_clock()``: the seconds JAX traces, lowers and compiles inside a block
 - ``check_out(path, tool, options, defaults, overwrite=False, resume=False, option="--out") -> OutState``:
   refuses a path that is a file, lies under a file, or is not writable; a folder that holds a run of
   another tool or with other options (unless ``overwrite``); ``resume`` with other options;
@@ -509,6 +510,31 @@ def compilation_cache() -> str | None:
         return None
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     return os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir())
+
+
+COMPILE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+                  "/jax/core/compile/backend_compile_duration": "compile_s"}
+
+
+@contextlib.contextmanager
+def compile_clock():
+    """Seconds JAX spends tracing, lowering and compiling (XLA; a program found in the persistent cache
+    counts its load) inside the block, from ``jax.monitoring``'s events, summed over programs and threads:
+    a dict with the keys ``trace_s``, ``lower_s``, ``compile_s``, filled in as the block runs."""
+    import jax.monitoring
+
+    out = dict.fromkeys(COMPILE_EVENTS.values(), 0.0)
+
+    def listen(event, duration, **_):
+        if event in COMPILE_EVENTS:
+            out[COMPILE_EVENTS[event]] += duration
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield out
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
 
 
 def int_range(option: str, value: int, lo: int, hi: int) -> int:

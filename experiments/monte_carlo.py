@@ -131,9 +131,10 @@ def main(argv=None):
                desc="seeds", smoothing=0.1)
     t0 = time.time()
     fractions = montecarlo.error_sizes(perr)  # traced: the figures' nominal run reuses the batches' program
-    st = mcstudy.run_study(cfg, dist, key, args.seed_start, args.seeds, args.batch_size, n_check, store,
-                              saved=store.completed() if out_state.resume else (), process_id=args.process_id,
-                              num_processes=args.num_processes, progress=bar.update, fractions=fractions)
+    with cli.compile_clock() as jit_s:
+        st = mcstudy.run_study(cfg, dist, key, args.seed_start, args.seeds, args.batch_size, n_check, store,
+                               saved=store.completed() if out_state.resume else (), process_id=args.process_id,
+                               num_processes=args.num_processes, progress=bar.update, fractions=fractions)
     bar.close()
     if not lead:
         return 0
@@ -144,6 +145,7 @@ def main(argv=None):
     config = dict(options=options, param_error=dict(perr), vehicle=vehicle._asdict(), **cli.provenance(commit),
                   n_local_devices=len(jax.local_devices()), vector_width=cfg.vector_width, wall_s=wall,
                   first_batch_s_incl_compile=st.first_batch_s, check_s=st.check_s, seeds_per_s=args.seeds / wall,
+                  **{f"jax_{k}": v for k, v in jit_s.items()},
                   batches_resumed=st.n_loaded, n_diverged=int(per_seed.diverged.sum()),
                   n_lost=int(per_seed.lost.sum()), qp_check=qp_check, ci_method=CI_METHOD)
     io.write_csv(per_seed, os.path.join(args.out, "per_seed.csv"))

@@ -189,6 +189,7 @@ def test_cli_end_to_end(tmp_path):
         assert (out / name).exists(), name
     conf = json.loads((out / "config.json").read_text())
     assert conf["qp_check"]["n_qps_checked"] == 2 * 12 and 0 < conf["check_s"] < conf["wall_s"]
+    assert 0 < conf["jax_trace_s"] and 0 < conf["jax_compile_s"] < conf["wall_s"] and conf["jax_lower_s"] > 0
 
 
 @pytest.mark.parametrize("args, needle", [
