@@ -150,6 +150,7 @@ class Study(NamedTuple):
     n_loaded: int  # batches loaded from an earlier run instead of computed
     paths_s: np.ndarray | None  # (k_paths, steps + 1, 6) poses of the first seeds, when computed here
     check_s: float = 0.0  # seconds inside the ProxSuite check of the batches computed here, summed over its threads
+    batch_size: int = 0  # seeds per compiled call (``study_batch_size``): the shape of the study's program
 
 
 def study_batch_size(n_seeds: int, batch_size: int, vector_width: int, n_devices: int) -> int:
@@ -224,14 +225,14 @@ def run_study(cfg: MCConfig, dist: DisturbanceParams, base_key, seed_start: int,
         done = {lo: load_batch(b) for lo, b in runstore.gather(
             {lo: runstore.flatten(b) for lo, b in done.items()}).items()}  # every process's batches, on every process
     return Study([done[lo] for lo in sorted(done)], first[0] if first else None, n_loaded, paths[0] if paths else None,
-                 float(sum(checked)))
+                 float(sum(checked)), size)
 
 
 def nominal_run(cfg: MCConfig, base_key, size: int, fractions=None):
     """The nominal vehicle without disturbance through a study's own batch program (``run_study`` with these
     ``size`` and ``fractions``, so nothing new to compile): every lane runs it (error sizes 0, the disturbance
-    zero), lane 0 is kept. Returns (t, s, cte) over the steps, or None with sensing on, whose batches record
-    the filter's estimate, not the pose."""
+    zero), lane 0 is kept. Returns (t, s, pd, cte) over the steps (pd: the reference), or None with sensing on,
+    whose batches record the filter's estimate, not the pose."""
     if cfg.sim.sensed:
         return None
     zero = None if fractions is None else jnp.zeros_like(fractions)
@@ -239,8 +240,8 @@ def nominal_run(cfg: MCConfig, base_key, size: int, fractions=None):
     res = montecarlo.run_batch_sharded(cfg, DisturbanceParams(), base_key, jnp.asarray(seeds), fractions=zero)
     s = np.asarray(res.s[0])
     t = np.arange(s.shape[0]) * cfg.sim.mpc.T
-    pd = np.asarray(jax.vmap(cfg.sim.trajectory)(jnp.asarray(t)))
-    return t, s, np.asarray(metrics.cross_track_error(jnp.asarray(s[:, :3]), jnp.asarray(pd)))
+    pd = jax.vmap(cfg.sim.trajectory)(jnp.asarray(t))
+    return t, s, np.asarray(pd), np.asarray(metrics.cross_track_error(jnp.asarray(s[:, :3]), pd))
 
 
 def seed_table(batches, names):

@@ -154,8 +154,8 @@ def main(argv=None):
     if cte_time is not None:
         io.write_csv(cte_time, os.path.join(args.out, "cte_time.csv"))
     io.write_json(config, os.path.join(args.out, "config.json"))
-    size = mcstudy.study_batch_size(args.seeds, args.batch_size, cfg.vector_width, len(jax.local_devices()))
-    write_traces_and_figures(args, cfg, dist, key, st.paths_s, per_seed[~per_seed.lost], cte_time, size, fractions)
+    write_traces_and_figures(args, cfg, dist, key, st.paths_s, per_seed[~per_seed.lost], cte_time, st.batch_size,
+                             fractions)
     store.finish()
     report(args, summary, per_seed, qp_check, wall, st)
     return 0
@@ -177,7 +177,6 @@ def write_traces_and_figures(args, cfg, dist, key, paths_s, kept, cte_time, size
     """traces.npz (--save-traces) and the figures: the error band with the nominal run (``mcstudy.nominal_run``:
     the batches' program, batches of ``size`` with ``fractions``), the histograms, the first seeds' paths."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from auvjax import closedloop, disturbances, io, mcstudy, montecarlo
@@ -200,12 +199,11 @@ def write_traces_and_figures(args, cfg, dist, key, paths_s, kept, cte_time, size
     nominal = mcstudy.nominal_run(cfg, key, size, fractions)
     if nominal is None:  # sensing on: the one-seed closed loop, which records the true pose
         tr = jax.tree.map(np.asarray, closedloop.simulate(sim, vehicle, vehicle, disturbances.DisturbanceParams()))
-        nominal = tr.t, tr.s, tr.cte
-    t, _, nominal_cte = nominal
+        nominal = tr.t, tr.s, tr.pd, tr.cte
+    t, _, ref, nominal_cte = nominal
     q = None if cte_time is None else cte_time[["cte_p05_m", "cte_p50_m", "cte_p95_m"]].to_numpy()
     plots.mc_cte_band(t, q, nominal_cte, f"{len(kept)} seeds", os.path.join(args.out, "cte_time.png"))
     plots.mc_histograms(kept, os.path.join(args.out, "cte_hist.png"))
-    ref = np.asarray(jax.vmap(traj)(jnp.asarray(t)))
     plots.paths_3d({f"seed {args.seed_start + i}": {"s": paths_s[i]} for i in range(k_paths)}, ref,
                    ", ".join([traj.name, f"{args.plant} plant"]
                              + ([f"{args.controller} controller"] if args.controller != "paper" else [])

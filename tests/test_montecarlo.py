@@ -94,13 +94,14 @@ def test_traced_error_sizes_give_the_same_rows_and_the_nominal_run(ref8):
     res = montecarlo.run_batch(CFG, DIST, KEY, jnp.arange(3), fr)
     for f in FIELDS:
         np.testing.assert_array_equal(np.asarray(getattr(res, f)), ref8[f][:3], err_msg=f)
-    t, s, cte = mcstudy.nominal_run(CFG, KEY, 3, fr)
+    t, s, pd, cte = mcstudy.nominal_run(CFG, KEY, 3, fr)
     plant = montecarlo.perturb(FALCON, CFG.param_error, jnp.ones(len(CFG.param_error)))  # FALCON, as arrays
     tr = closedloop.simulate(SIM, plant, FALCON, disturbances.DisturbanceParams(),
                              montecarlo.seed_keys(KEY, 0).disturbance)
     np.testing.assert_allclose(t, np.asarray(tr.t), rtol=0, atol=1e-12)
     np.testing.assert_allclose(s, np.asarray(tr.s), rtol=0, atol=1e-12)
     np.testing.assert_allclose(cte, np.asarray(tr.cte), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pd, np.asarray(tr.pd), rtol=0, atol=1e-12)
     assert np.abs(s - ref8["s"][0]).max() > 1e-3  # seed 0 itself (errors and disturbance) is another run
     sensed = montecarlo.MCConfig(sim=dataclasses.replace(SIM, sensing=sensors.DEFAULT), param_error=CFG.param_error)
     assert mcstudy.nominal_run(sensed, KEY, 3, fr) is None
