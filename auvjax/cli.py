@@ -252,6 +252,11 @@ STUDY_OPTIONS = {
                                  "vehicle file's [thrusters] table: limits, deadband, lag, allocation; dynamic plant)"),
     "allocation": ("qp", None, "thrusters: qp (the allocation QP, solved by the JAX solver, checked by ProxSuite) or "
                                "pinv (pseudoinverse, then each thruster clipped)"),
+    "allocation_weights": ("1,1,1,1,1,1", None, "thrusters, allocation QP: the weight of each axis' shortfall, "
+                                                "surge, sway, heave, roll, pitch, yaw (N and N m; above 1 on roll "
+                                                "and pitch keeps the vehicle upright when the thrust falls short)"),
+    "thrust_margin": (0.8, float, "thrusters, thrust-aware MPC: the share (0, 1] of each axis' capacity the MPC "
+                                  "may plan for"),
     "thruster_fault": ("none", None, "thrusters: none, random (per seed: one thruster or none fails at a random "
                                      "time) or I@T (thruster I, from 0, fails at T s)"),
     "fault_mode": ("zero", None, "what a failed thruster gives: zero, stuck (its force at the failure time) or "
@@ -269,8 +274,16 @@ STUDY_OPTIONS["filter_angular_noise"] = (
     1.0, float, "EKF with --sensors: its process noise on the angular accelerations times this (1: the default "
                 "tuning); above 1 the filter follows unmodelled moments such as a centre-of-buoyancy error "
                 "(docs/robustness.md)")
-HARDWARE = ("actuators", "allocation", "thruster_fault", "fault_mode", "fault_aware", "time_scale", "sensors",
-            "filter_angular_noise")
+STUDY_OPTIONS["filter_bias"] = (
+    "no", None, "EKF with --sensors: yes adds six states, the body acceleration the nominal model misses (a "
+                "random walk per axis), estimated with the rest; no: the 18-state filter (docs/estimation.md)")
+STUDY_OPTIONS["filter_water"] = (
+    "default", None, "EKF with --sensors: its model of the water velocity: default (a slow current, a random "
+                     "walk), matched (a random walk of sigma^2 / T per axis, matched to the random disturbance's "
+                     "redraw every period) or redraw (redrawn at each sampling instant with mean 0 and std sigma, "
+                     "as eq. 61 draws it; the random disturbance alone)")
+HARDWARE = ("actuators", "allocation", "allocation_weights", "thrust_margin", "thruster_fault", "fault_mode",
+            "fault_aware", "time_scale", "sensors", "filter_angular_noise", "filter_bias", "filter_water")
 MAX_NOISE_SCALE = 1e8
 ACTUATORS = ("ideal", "thrusters")
 ALLOCATIONS = ("qp", "pinv")  # allocation.METHODS (a test keeps them equal)
@@ -342,14 +355,26 @@ def hardware(a) -> None:
         number("--time-scale", _float("--time-scale", a.time_scale), lo=0.0, hi=MAX_TIME_SCALE, lo_open=True)
     if "sensors" in vars(a):
         check_sensors(a)
-    if "filter_angular_noise" in vars(a):
+    have = vars(a)
+    if "filter_angular_noise" in have:
         number("--filter-angular-noise", a.filter_angular_noise, lo=0.0, hi=MAX_NOISE_SCALE, lo_open=True)
-        if a.filter_angular_noise != 1.0 and getattr(a, "sensors", "perfect") == "perfect":
-            raise UsageError(f"--filter-angular-noise {a.filter_angular_noise:g} needs --sensors (perfect sensing "
-                             "has no filter)")
+    if "filter_bias" in have:
+        choice("--filter-bias", a.filter_bias, ("no", "yes"))
+    if "filter_water" in have:
+        water_model("--filter-water", a.filter_water, getattr(a, "disturbance", "random"))
+    for name in ("filter_angular_noise", "filter_bias", "filter_water"):  # the filter's options need one
+        if name in have and have[name] != STUDY_OPTIONS[name][0] and getattr(a, "sensors", "perfect") == "perfect":
+            raise UsageError(f"--{name.replace('_', '-')} {have[name]:{'g' if isinstance(have[name], float) else ''}} "
+                             "needs --sensors (perfect sensing has no filter)")
+    if "allocation_weights" in have:
+        allocation_weights(a.allocation_weights)
+    if "thrust_margin" in have:
+        number("--thrust-margin", a.thrust_margin, lo=0.0, hi=1.0, lo_open=True)
     if a.actuators == "ideal":
-        for opt, val, default in (("--thruster-fault", a.thruster_fault, "none"), ("--time-scale", a.time_scale, "1")):
-            if val == "feasible" or (opt == "--thruster-fault" and val != default):
+        for opt, val, default in (("--thruster-fault", a.thruster_fault, "none"), ("--time-scale", a.time_scale, "1"),
+                                  ("--allocation-weights", getattr(a, "allocation_weights", "1,1,1,1,1,1"),
+                                   "1,1,1,1,1,1"), ("--thrust-margin", getattr(a, "thrust_margin", 0.8), 0.8)):
+            if val == "feasible" or (opt != "--time-scale" and val != default):  # a time scale alone is fine
                 raise UsageError(f"{opt} {val} needs --actuators thrusters")
         return
     if getattr(a, "plant", "dynamic") != "dynamic":
@@ -565,6 +590,29 @@ def number(option: str, value: float, lo: float | None = None, hi: float | None 
         both = " and".join(s for s in (lo_s, hi_s) if s)
         raise UsageError(f"{option} must be a finite number{both}, got {value!r}")
     return float(value)
+
+
+def allocation_weights(spec: str) -> tuple:
+    """``--allocation-weights``: six positive finite numbers, comma-separated."""
+    parts = spec.split(",")
+    try:
+        w = tuple(float(x) for x in parts)
+    except ValueError:
+        w = ()
+    if len(w) != 6 or not all(math.isfinite(x) and x > 0 for x in w):
+        raise UsageError(f"--allocation-weights must be 6 positive numbers (surge, sway, heave, roll, pitch, yaw), "
+                         f"got {spec!r}")
+    return w
+
+
+def water_model(option: str, value: str, disturbance: str) -> str:
+    """A filter water model (``studyconfig.WATER_MODELS``); redraw only with the random disturbance alone
+    (``estimator.redraw_water_noise``'s rule, checked here before JAX is imported)."""
+    choice(option, value, ("default", "matched", "redraw"))
+    if value == "redraw" and set(disturbance.split("+")) != {"random"}:
+        raise UsageError(f"{option} redraw models the random disturbance alone (eq. 61), got --disturbance "
+                         f"{disturbance} (use matched or default)")
+    return value
 
 
 def choice(option: str, value: str, allowed) -> str:

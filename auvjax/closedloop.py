@@ -202,7 +202,7 @@ def initial_carry(cfg: SimConfig, key=None) -> Carry:
     s0 = jnp.asarray(cfg.mpc.s0, dtype)
     sense = None
     if cfg.sensed:
-        sense = sensing.init(cfg.sensing, key, s0, v0, cfg.est_init)
+        sense = sensing.init(cfg.sensing, key, s0, v0, cfg.est_init, accel=bool(cfg.est_noise.q_a))
     return Carry(s0, v0, warm, v0, jnp.zeros(6, dtype), act, sense)
 
 

@@ -19,6 +19,11 @@ definite. Innovations of the AHRS angles are wrapped to [-pi, pi) (the state's a
 they stay continuous like the plant's). The filter ignores the DVL's per-seed scale error (0.1 %: about
 1 mm/s at 1 m/s against 20 mm/s of noise).
 
+Optional acceleration bias (``ProcessNoise.q_a`` not empty, n = 24): six more states a, a body-frame
+acceleration the nominal model misses (model error, a trim moment from the centres), v' = M^-1 (tau - N) + a,
+a' = white noise of density q_a (a random walk). The statistics stay on the first 18 states (``error``,
+``nees``): a has no true value to compare with.
+
 Why not a library: dynamax (probml) was the candidate. Its extended_kalman_filter runs a whole emission
 sequence of one fixed dimension inside its own scan; here the filter is one stage of the closed loop's
 scan (the controller needs the estimate every tick), the measurement blocks arrive at different rates and
@@ -41,13 +46,14 @@ from auvjax import model, plants
 from auvjax.params import VehicleParams
 from auvjax.sensors import Measurement, SensorConfig, SensorMask, fix_sigma, wrap
 
-N_STATE = 18
+N_STATE = 18  # the states with a true value (the statistics' degrees of freedom)
 POS, ATT, VEL, RATE, BIAS, CURRENT = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18)
+ACCEL = slice(18, 24)  # the optional acceleration bias
 
 
 class EstState(NamedTuple):
-    x: jax.Array  # (18,) [s, v, b, c]
-    P: jax.Array  # (18, 18)
+    x: jax.Array  # (18,) [s, v, b, c], or (24,) [s, v, b, c, a] with the acceleration bias
+    P: jax.Array  # (n, n)
 
     @property
     def s(self):
@@ -73,6 +79,25 @@ class ProcessNoise(NamedTuple):
     # not a density: the std (m/s) of a water velocity redrawn at every sampling instant, independent of the
     # past (the random disturbance of eq. 61; ``redraw_water_noise``); 0 on an axis: no redraw there
     redraw: tuple = (0.0,) * 3
+    # the acceleration bias' random walk, (m/s^2)^2/s and (rad/s^2)^2/s per body axis; () : no bias states
+    q_a: tuple = ()
+
+
+# tuning values (assumed, then chosen by the margin study's runs, docs/robustness.md): a linear bias that moves
+# by about 0.01 m/s^2 in a second (a slow trim force; more lets the filter trade v for the water velocity c,
+# which the DVL cannot tell apart) and an angular one by about 0.3 rad/s^2 (a 1 cm centre error's moment is
+# about 3 rad/s^2 on the BlueROV2 Heavy, ``angular_noise``, within its initial spread)
+ACCEL_NOISE = (1e-4,) * 3 + (1e-1,) * 3  # (m/s^2)^2/s, (rad/s^2)^2/s
+ACCEL_INIT_STD = (0.01,) * 3 + (3.0,) * 3  # m/s^2, rad/s^2
+
+
+def with_accel_bias(q: ProcessNoise, q_a=ACCEL_NOISE) -> ProcessNoise:
+    """q with the acceleration-bias states on (24 states)."""
+    return q._replace(q_a=tuple(float(x) for x in q_a))
+
+
+def n_state(q: ProcessNoise) -> int:
+    return N_STATE + len(q.q_a)
 
 
 def angular_noise(q: ProcessNoise, k: float) -> ProcessNoise:
@@ -121,20 +146,26 @@ class InitStd(NamedTuple):
     rate: float = 0.01  # rad/s
     bias: float = 10.0 * math.pi / 180 / 3600  # rad/s (sensors.DEFAULT.gyro.bias_sigma0)
     current: float = 0.3  # m/s
+    accel: tuple = ACCEL_INIT_STD  # the acceleration bias' (with ``ProcessNoise.q_a``)
 
 
-def initial_covariance(std: InitStd = InitStd(), dtype=None):
+def initial_covariance(std: InitStd = InitStd(), dtype=None, accel: bool = False):
     dtype = dtype or jnp.zeros(()).dtype
-    sd = jnp.concatenate([jnp.full(3, std.pos), jnp.full(3, std.att), jnp.full(3, std.vel), jnp.full(3, std.rate),
-                          jnp.full(3, std.bias), jnp.full(3, std.current)]).astype(dtype)
+    parts = [jnp.full(3, std.pos), jnp.full(3, std.att), jnp.full(3, std.vel), jnp.full(3, std.rate),
+             jnp.full(3, std.bias), jnp.full(3, std.current)]
+    if accel:
+        parts.append(jnp.asarray(std.accel))
+    sd = jnp.concatenate(parts).astype(dtype)
     return jnp.diag(sd**2)
 
 
-def init(s, v, std: InitStd = InitStd(), key=None, b=None, c=None) -> EstState:
-    """The filter at tick 0: mean [s, v, b, c] (b, c zero when None), covariance diag(std^2).
+def init(s, v, std: InitStd = InitStd(), key=None, b=None, c=None, accel: bool = False) -> EstState:
+    """The filter at tick 0: mean [s, v, b, c] (b, c zero when None; with ``accel`` the bias a = 0 appended),
+    covariance diag(std^2).
 
-    With ``key`` the mean is the given state plus one draw of N(0, P0), so that the initial error is
-    distributed as the filter believes (what a consistency test needs when s, v are the true state).
+    With ``key`` the mean of the 18 true states is the given state plus one draw of N(0, P0), so that the
+    initial error is distributed as the filter believes (what a consistency test needs when s, v are the true
+    state); the bias starts at 0, its unknown value within its spread.
     """
     dtype = s.dtype
     b = jnp.zeros(3, dtype) if b is None else b
@@ -143,6 +174,9 @@ def init(s, v, std: InitStd = InitStd(), key=None, b=None, c=None) -> EstState:
     P = initial_covariance(std, dtype)
     if key is not None:
         x = x + jnp.sqrt(jnp.diag(P)) * jax.random.normal(key, (N_STATE,), dtype)
+    if accel:
+        x = jnp.concatenate([x, jnp.zeros(6, dtype)])
+        P = initial_covariance(std, dtype, accel=True)
     return EstState(x, P)
 
 
@@ -187,10 +221,14 @@ def kf_update(x, P, z, h, R, valid=True, residual=None):
 
 
 def rate(p: VehicleParams, x, tau):
-    """x' of the process model (the nominal model, eqs 5 and 9, plus the water velocity c)."""
+    """x' of the process model (the nominal model, eqs 5 and 9, plus the water velocity c and, with 24
+    states, the acceleration bias a)."""
     s, v, c = x[:6], x[6:12], x[CURRENT]
     s_dot = model.kinematics(s, v) + jnp.concatenate([c, jnp.zeros(3, x.dtype)])
-    return jnp.concatenate([s_dot, model.acceleration(p, s, v, tau), jnp.zeros(6, x.dtype)])
+    v_dot = model.acceleration(p, s, v, tau)
+    if x.shape[0] > N_STATE:
+        v_dot = v_dot + x[ACCEL]
+    return jnp.concatenate([s_dot, v_dot, jnp.zeros(x.shape[0] - 12, x.dtype)])
 
 
 def transition(p: VehicleParams, x, tau, dt, substeps: int = 1):
@@ -199,9 +237,11 @@ def transition(p: VehicleParams, x, tau, dt, substeps: int = 1):
 
 
 def process_covariance(F, q: ProcessNoise, dt):
-    """Qd = (F Qc F^T + Qc) dt / 2, Qc = diag(q_s, q_v, q_b, q_c)."""
-    Qc = jnp.diag(jnp.concatenate([jnp.asarray(q.q_s), jnp.asarray(q.q_v), jnp.asarray(q.q_b),
-                                   jnp.asarray(q.q_c)]).astype(F.dtype))
+    """Qd = (F Qc F^T + Qc) dt / 2, Qc = diag(q_s, q_v, q_b, q_c[, q_a])."""
+    parts = [jnp.asarray(q.q_s), jnp.asarray(q.q_v), jnp.asarray(q.q_b), jnp.asarray(q.q_c)]
+    if q.q_a:
+        parts.append(jnp.asarray(q.q_a))
+    Qc = jnp.diag(jnp.concatenate(parts).astype(F.dtype))
     return 0.5 * (F @ Qc @ F.T + Qc) * dt
 
 
@@ -251,11 +291,12 @@ def step(est: EstState, tau, meas: Measurement, nominal_p: VehicleParams, cfg: S
 
 
 def error(est: EstState, s, v, b=None, c=None):
-    """Estimation error x_hat - x_true (18,), angle errors wrapped to [-pi, pi); b, c zero when None."""
+    """Estimation error x_hat - x_true of the 18 true states, angle errors wrapped to [-pi, pi); b, c zero
+    when None (the acceleration bias, if any, is left out)."""
     dt = s.dtype
     b = jnp.zeros(3, dt) if b is None else b
     c = jnp.zeros(3, dt) if c is None else c
-    e = est.x - jnp.concatenate([s, v, b, c])
+    e = est.x[:N_STATE] - jnp.concatenate([s, v, b, c])
     return e.at[ATT].set(wrap(e[ATT]))
 
 

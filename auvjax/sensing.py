@@ -77,10 +77,11 @@ def samples(cfg: SensorConfig, T: float, substeps: int) -> int:
     return n
 
 
-def init(cfg: SensorConfig, key, s0, v0, std: InitStd = InitStd()) -> State:
-    """The stage at k = 0 for the run's ``key``: the sensors' per-seed draws, the filter's prior."""
+def init(cfg: SensorConfig, key, s0, v0, std: InitStd = InitStd(), accel: bool = False) -> State:
+    """The stage at k = 0 for the run's ``key``: the sensors' per-seed draws, the filter's prior (with
+    ``accel``, the acceleration-bias states, ``estimator.with_accel_bias``)."""
     sens = sensors.init(cfg, jax.random.fold_in(key, SENSOR_KEY), s0.dtype)
-    est = estimator.init(s0, v0, std, key=jax.random.fold_in(key, FILTER_KEY))
+    est = estimator.init(s0, v0, std, key=jax.random.fold_in(key, FILTER_KEY), accel=accel)
     return State(est, sens)
 
 
@@ -148,7 +149,8 @@ def period(plant_p, T: float, substeps: int, n_s: int, wrench, observe, *, s, v,
 def record(e: State, s, v, d, s_hat, drops) -> Record:
     """The step's ``Record``: e at the period's end against the true (s, v), gyro bias and water velocity d."""
     err = estimator.error(e.est, s, v, e.sens.gyro_bias, d)
-    nees = estimator.nees(err, e.est.P)
+    n = estimator.N_STATE
+    nees = estimator.nees(err, e.est.P[:n, :n])  # the marginal of the 18 true states
     lo, hi = estimator.nees_bounds(NEES_DIM)
     return Record(s_hat=s_hat, err_pos=jnp.linalg.norm(err[estimator.POS]),
                   err_att=jnp.linalg.norm(err[estimator.ATT]), err_vel=jnp.linalg.norm(err[estimator.VEL]),

@@ -54,22 +54,51 @@ def sensor_config(spec: str = "perfect"):
     return None if cfg.perfect else cfg
 
 
+WATER_MODELS = ("default", "matched", "redraw")
+
+
+def filter_noise(*, angular: float = 1.0, bias: str = "no", water: str = "default", disturbance: str = "random",
+                 T: float = 0.5):
+    """The filter's ``estimator.ProcessNoise`` of the study options: the angular noise factor, the acceleration
+    bias ("yes"/"no") and the water model (``WATER_MODELS``: ``estimator.ProcessNoise``'s slow current, or
+    ``matched_water_noise`` / ``redraw_water_noise`` of the disturbance spec, sampling period T)."""
+    from auvjax import disturbances, estimator
+
+    q = estimator.ProcessNoise()
+    if angular != 1.0:  # 1: the default tuning, unchanged
+        q = estimator.angular_noise(q, angular)
+    if bias == "yes":
+        q = estimator.with_accel_bias(q)
+    if water == "matched":
+        q = estimator.matched_water_noise(q, disturbances.parse(disturbance), T)
+    elif water == "redraw":
+        q = estimator.redraw_water_noise(q, disturbances.parse(disturbance))
+    elif water != "default":
+        raise ValueError(f"filter water model {water!r}: one of {', '.join(WATER_MODELS)}")
+    return q
+
+
 def actuators_of(vehicle: str = "falcon", *, allocation: str = "qp", thruster_fault: str = "none",
-              fault_mode: str = "zero", fault_aware: str = "no"):
+              fault_mode: str = "zero", fault_aware: str = "no", allocation_weights: str = "1,1,1,1,1,1",
+                 thrust_margin: float = 0.8):
     """The ``actuators.Actuators`` of the vehicle's [thrusters] table and the fault options."""
     from auvjax import actuators as act
     from auvjax import thrusters
 
     kind, idx, t = thrusters.parse_fault(thruster_fault)
     fault = thrusters.FaultSpec(kind=kind, index=idx, t=t, mode=fault_mode, aware=fault_aware == "yes")
-    return act.Actuators(thruster_layout(vehicle), allocation=allocation, fault=fault)
+    weights = tuple(float(x) for x in allocation_weights.split(","))
+    return act.Actuators(thruster_layout(vehicle), allocation=allocation, fault=fault, weights=weights,
+                         margin=float(thrust_margin))
 
 
 def sim_config(*, vehicle: str = "falcon", trajectory: str | None = None, plant: str | None = None,
                controller=None, dtype: str = "float64", steps: int | None = None, qp_iters: int = 100,
-               actuators: str = "ideal", allocation: str = "qp", thruster_fault: str = "none",
+               actuators: str = "ideal", allocation: str = "qp", allocation_weights: str = "1,1,1,1,1,1",
+               thrust_margin: float = 0.8, thruster_fault: str = "none",
                fault_mode: str = "zero", fault_aware: str = "no", time_scale: str = "1",
-               sensors: str = "perfect", filter_angular_noise: float = 1.0, **overrides):
+               sensors: str = "perfect", filter_angular_noise: float = 1.0, filter_bias: str = "no",
+               filter_water: str = "default", disturbance: str = "random", **overrides):
     """(``closedloop.SimConfig``, ``VehicleParams``) of a study's options.
 
     Args:
@@ -82,7 +111,8 @@ def sim_config(*, vehicle: str = "falcon", trajectory: str | None = None, plant:
             ``thruster_fault``, ``fault_mode``, ``fault_aware``; the MPC's limits at the thrusters' top speed).
         time_scale: speed factor on the path, or "feasible"; "1" with ideal actuators leaves the path
             unwrapped (the paper's rows unchanged).
-        sensors, filter_angular_noise: sensor name or PATH.toml; the filter's angular noise factor.
+        sensors, filter_angular_noise, filter_bias, filter_water: sensor name or PATH.toml; the filter's
+            process noise (``filter_noise``), its water model of ``disturbance`` (the spec the runs use).
         overrides: further ``SimConfig`` fields, applied last.
     """
     from auvjax import actuators as act
@@ -102,13 +132,16 @@ def sim_config(*, vehicle: str = "falcon", trajectory: str | None = None, plant:
                                                     scale_of(vehicle, trajectory or "raster", time_scale))
     if thrust:
         kw["actuators"] = actuators_of(vehicle, allocation=allocation, thruster_fault=thruster_fault,
-                                       fault_mode=fault_mode, fault_aware=fault_aware)
+                                       fault_mode=fault_mode, fault_aware=fault_aware,
+                                       allocation_weights=allocation_weights, thrust_margin=thrust_margin)
         kw["mpc"] = act.top_speed_mpc(kw["actuators"], p, kw["mpc"])
     if sensors != "perfect":
         kw["sensing"] = sensor_config(sensors)
-        if filter_angular_noise != 1.0:  # 1: the default tuning, unchanged
-            from auvjax import estimator
+        from auvjax import estimator
 
-            kw["est_noise"] = estimator.angular_noise(estimator.ProcessNoise(), filter_angular_noise)
+        q = filter_noise(angular=filter_angular_noise, bias=filter_bias, water=filter_water,
+                         disturbance=disturbance, T=kw["mpc"].T)
+        if q != estimator.ProcessNoise():
+            kw["est_noise"] = q
     kw.update(overrides)
     return closedloop.SimConfig(**kw), p

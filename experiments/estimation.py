@@ -69,10 +69,7 @@ def validate(a):
     levels = cli.name_list("--sensing", a.sensing)
     acts = cli.name_list("--actuators", a.actuators, cli.ACTUATORS)
     cli.choice("--allocation", a.allocation, cli.ALLOCATIONS)
-    cli.choice("--water-noise", a.water_noise, ("default", "matched", "redraw"))
-    if a.water_noise == "redraw" and set(a.disturbance.split("+")) != {"random"}:
-        raise cli.UsageError(f"--water-noise redraw models the random disturbance alone (eq. 61), got "
-                             f"--disturbance {a.disturbance}")
+    cli.water_model("--water-noise", a.water_noise, a.disturbance)
     for v in vehicles:  # each vehicle's [thrusters] table and each sensing level, through the shared checks
         for act in acts:
             for s in levels:
@@ -119,16 +116,14 @@ def main(argv=None):
         import jax
 
         jax.config.update("jax_enable_x64", True)
-        from auvjax import disturbances, estimator, sensingstudy
+        from auvjax import disturbances, estimator, sensingstudy, studyconfig
 
         cfgs, scales = base_configs(args, vehicles, acts)
         dist = disturbances.parse(args.disturbance)
         est_noise = None
-        if args.water_noise == "matched":
-            T = cfgs[vehicles[0], acts[0]].sim.mpc.T
-            est_noise = estimator.matched_water_noise(estimator.ProcessNoise(), dist, T)
-        elif args.water_noise == "redraw":
-            est_noise = estimator.redraw_water_noise(estimator.ProcessNoise(), dist)
+        if args.water_noise != "default":
+            est_noise = studyconfig.filter_noise(water=args.water_noise, disturbance=args.disturbance,
+                                                 T=cfgs[vehicles[0], acts[0]].sim.mpc.T)
         pts = sensingstudy.points(vehicles, controllers, acts, levels)
         for pt in pts:  # every point's closed loop is built (and refused) before anything is written
             try:

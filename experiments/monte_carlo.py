@@ -173,6 +173,29 @@ def start_jax(args):
     return jax
 
 
+def trace_arrays(tr, keep: int) -> dict:
+    """The first ``keep`` seeds of a ``closedloop.Trace`` as named arrays; a stage's record (thrusters:
+    ``act``, sensing: ``est``) gives one array per field, named by its path: ``act_tau``, ``est_nees``, ..."""
+    import numpy as np
+
+    from auvjax import closedloop
+
+    out = {}
+
+    def add(name, val):
+        if val is None:
+            return
+        if hasattr(val, "_fields"):
+            for g in val._fields:
+                add(f"{name}_{g}", getattr(val, g))
+        else:
+            out[name] = np.asarray(val)[:keep]
+
+    for f in closedloop.Trace._fields:
+        add(f, getattr(tr, f))
+    return out
+
+
 def write_traces_and_figures(args, cfg, dist, key, paths_s, kept, cte_time, size, fractions):
     """traces.npz (--save-traces) and the figures: the error band with the nominal run (``mcstudy.nominal_run``:
     the batches' program, batches of ``size`` with ``fractions``), the histograms, the first seeds' paths."""
@@ -190,7 +213,7 @@ def write_traces_and_figures(args, cfg, dist, key, paths_s, kept, cte_time, size
         if args.save_traces > 0:
             keep = min(args.save_traces, args.seeds)
             io.write_npz(os.path.join(args.out, "traces.npz"), seeds=np.arange(args.seed_start, args.seed_start + keep),
-                         **{f: getattr(tr, f)[:keep] for f in closedloop.Trace._fields if getattr(tr, f) is not None})
+                         **trace_arrays(tr, keep))
     if args.no_figures:
         return
     from auvjax import plots

@@ -289,9 +289,15 @@ def figure_title(a) -> str:
         parts.append(f"time scale {a.time_scale}")
     if a.actuators != "ideal":
         parts.append(f"{a.actuators} ({a.allocation})")
+        if a.allocation_weights != cli.STUDY_OPTIONS["allocation_weights"][0]:
+            parts.append(f"weights {a.allocation_weights}")
+        if a.thrust_margin != cli.STUDY_OPTIONS["thrust_margin"][0]:
+            parts.append(f"margin {a.thrust_margin:g}")
     if a.sensors != "perfect":
         parts.append(f"sensors {cli.tag(a.sensors)}" + (f", filter angular noise x{a.filter_angular_noise:g}"
-                                                        if a.filter_angular_noise != 1.0 else ""))
+                                                        if a.filter_angular_noise != 1.0 else "")
+                     + (", filter bias" if a.filter_bias == "yes" else "")
+                     + (f", water {a.filter_water}" if a.filter_water != "default" else ""))
     if a.held != "none":
         parts.append(f"held {a.held}")
     return ", ".join(parts) + f", {a.seeds} seeds per point"

@@ -293,3 +293,47 @@ def test_a_seeds_run_depends_only_on_its_key(auv_nees):
     those of its first run, bit for bit (keys folded per seed, nothing read from the lane)."""
     n, eig = auv_nees
     lanes.assert_lanes_follow_keys((n, eig), auv_batch(keys_of(np.arange(48)[::-1])))
+
+
+# the acceleration bias (24 states): truth = the nominal model plus a constant acceleration the filter does not
+# know (a centre-of-buoyancy moment of about 1 N m on the BlueROV2 Heavy is 3 rad/s^2), default sensors
+A_TRUE = np.array([0.01, -0.005, 0.008, 1.0, -2.0, 0.5])  # within the prior (estimator.ACCEL_INIT_STD)
+
+
+def biased_run(q, key):
+    k_sens, k_init = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
+    s0, v0, tau = jnp.asarray(S0), jnp.asarray(V0), jnp.asarray(TAU)
+    st = sensors.init(CFG_NEES, k_sens)
+    est = estimator.init(s0, v0, key=k_init, accel=bool(q.q_a))
+    est = est._replace(x=est.x.at[estimator.BIAS].add(st.gyro_bias))
+    xt0 = jnp.concatenate([s0, v0, jnp.zeros(6), jnp.asarray(A_TRUE)])  # truth: a held constant
+
+    def body(c, k):
+        xt, est, st = c
+        xt = estimator.transition(P_NOM, xt, tau, CFG.h)
+        est = estimator.predict(est, tau, P_NOM, CFG.h, q)
+        m, st1 = sensors.measure(CFG_NEES, st, xt[:6], xt[6:12], k_sens, k + 1, xt[15:18])
+        est = estimator.update(est, m, CFG_NEES)
+        e = estimator.error(est, xt[:6], xt[6:12], st.gyro_bias, xt[15:18])
+        return (xt, est, st1), estimator.nees(e, est.P[:18, :18])
+
+    (_, est, _), n = jax.lax.scan(body, (xt0, est, st), jnp.arange(TICKS))
+    return est, n
+
+
+def test_acceleration_bias_is_estimated_and_keeps_the_filter_consistent():
+    """With the bias states the filter finds the unmodelled acceleration and its 18-state NEES stays below its
+    chi-square bound; the 18-state filter on the same truth does not (so the states are what matters). The
+    truth here has no process noise, so the filter may be conservative (NEES below 18), not overconfident."""
+    q = estimator.with_accel_bias(estimator.ProcessNoise())
+    est, n = jax.jit(lambda k: biased_run(q, k))(jax.random.key(5))
+    _, n18 = jax.jit(lambda k: biased_run(estimator.ProcessNoise(), k))(jax.random.key(5))
+    a_hat, sd = np.asarray(est.x[estimator.ACCEL]), np.sqrt(np.diag(np.asarray(est.P))[estimator.ACCEL])
+    assert est.x.shape == (24,) and (np.linalg.eigvalsh(np.asarray(est.P)) > 0).all()
+    # after 10 s each component within 4 sigma of the truth, the angular spread a tenth of its prior's (3)
+    assert (np.abs(a_hat - A_TRUE) < 4 * sd).all(), (a_hat, sd)
+    assert (sd[3:] < 0.3).all(), sd
+    _, hi = estimator.nees_bounds(18)
+    late = np.asarray(n)[TICKS // 2:]  # once the bias has been found
+    assert late.mean() < hi and (late < hi).mean() >= 0.9, late.mean()
+    assert np.asarray(n18)[TICKS // 2:].mean() > 100 * hi  # without the states: far outside (measured ~4e4)

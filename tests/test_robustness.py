@@ -192,6 +192,12 @@ def test_cli_tiny_margin_run_end_to_end(tmp_path):
     (["--held", "cob_offset=1.5"], "--held"),
     (["--filter-angular-noise", "100"], "needs --sensors"),
     (["--filter-angular-noise", "0", "--sensors", "default"], "--filter-angular-noise"),
+    (["--filter-bias", "yes"], "needs --sensors"),
+    (["--filter-water", "redraw", "--sensors", "default", "--disturbance", "random+current"],
+     "random disturbance alone"),
+    (["--allocation-weights", "1,1,1,0,1,1", "--actuators", "thrusters", "--vehicle", "bluerov2_heavy"],
+     "--allocation-weights"),
+    (["--thrust-margin", "0.5"], "needs --actuators thrusters"),
     (["--controllers", "pid"], "--controllers"),
     (["--loss-threshold", "0"], "--loss-threshold"),
     (["--seeds", "0"], "--seeds"),
@@ -278,6 +284,14 @@ def test_filter_angular_noise_reaches_the_filter_and_nothing_else():
     assert q.q_v[:3] == base.q_v[:3] and q.q_v[3:] == tuple(100.0 * x for x in base.q_v[3:])
     assert (q.q_s, q.q_b, q.q_c) == (base.q_s, base.q_b, base.q_c)
     assert sim_of() == sim_of("--filter-angular-noise", "1") and sim_of().est_noise == base
+    # the filter's bias states and water model, and the thrusters' allocation weights and margin
+    q = sim_of("--filter-bias", "yes", "--filter-water", "redraw").est_noise
+    assert q.q_a == estimator.ACCEL_NOISE and q.redraw == (0.4, 0.3, 0.2)  # eq. (61)'s std (disturbances)
+    assert (q.q_s, q.q_v, q.q_b, q.q_c) == (base.q_s, base.q_v, base.q_b, base.q_c)
+    act = sim_of("--actuators", "thrusters", "--allocation-weights", "1,1,1,100,100,1",
+                 "--thrust-margin", "1").actuators
+    assert act.weights == (1.0, 1.0, 1.0, 100.0, 100.0, 1.0) and act.margin == 1.0
+    assert sim_of("--actuators", "thrusters").actuators.weights == (1.0,) * 6
 
 
 def test_the_figure_title_names_the_vehicle_and_the_hardware():
