@@ -49,6 +49,8 @@ def build_parser():
                         "current), matched (a random walk of sigma^2 / T, matched to the random disturbance's "
                         "redraw every period) or redraw (the water redrawn at each sampling instant, mean 0 and "
                         "std sigma, as the random disturbance (61) alone draws it)")
+    cli.add_study_options(p, ("filter_bias",), filter_bias_help="yes: the EKF with six more states, the body "
+                          "acceleration the nominal model misses (a random walk per axis); no: the 18-state filter")
     p.add_argument("--batch-size", type=int, default=64, help="seeds per compiled vmapped batch")
     p.add_argument("--check", type=int, default=0, help="seeds per point whose MPC (and allocation) QPs ProxSuite "
                                                         "checks")
@@ -70,6 +72,7 @@ def validate(a):
     acts = cli.name_list("--actuators", a.actuators, cli.ACTUATORS)
     cli.choice("--allocation", a.allocation, cli.ALLOCATIONS)
     cli.water_model("--water-noise", a.water_noise, a.disturbance)
+    cli.choice("--filter-bias", a.filter_bias, ("no", "yes"))
     for v in vehicles:  # each vehicle's [thrusters] table and each sensing level, through the shared checks
         for act in acts:
             for s in levels:
@@ -121,9 +124,9 @@ def main(argv=None):
         cfgs, scales = base_configs(args, vehicles, acts)
         dist = disturbances.parse(args.disturbance)
         est_noise = None
-        if args.water_noise != "default":
-            est_noise = studyconfig.filter_noise(water=args.water_noise, disturbance=args.disturbance,
-                                                 T=cfgs[vehicles[0], acts[0]].sim.mpc.T)
+        if args.water_noise != "default" or args.filter_bias != "no":
+            est_noise = studyconfig.filter_noise(water=args.water_noise, bias=args.filter_bias,
+                                                 disturbance=args.disturbance, T=cfgs[vehicles[0], acts[0]].sim.mpc.T)
         pts = sensingstudy.points(vehicles, controllers, acts, levels)
         for pt in pts:  # every point's closed loop is built (and refused) before anything is written
             try:
