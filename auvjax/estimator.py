@@ -96,10 +96,6 @@ def with_accel_bias(q: ProcessNoise, q_a=ACCEL_NOISE) -> ProcessNoise:
     return q._replace(q_a=tuple(float(x) for x in q_a))
 
 
-def n_state(q: ProcessNoise) -> int:
-    return N_STATE + len(q.q_a)
-
-
 def angular_noise(q: ProcessNoise, k: float) -> ProcessNoise:
     """q with its noise on the angular accelerations (q_v's last three) times k. The default density,
     1e-5 (rad/s^2)^2 s, lets the filter's angular rate wander by about 3e-3 rad/s in a second; a 1 cm

@@ -80,7 +80,7 @@ def filter_noise(*, angular: float = 1.0, bias: str = "no", water: str = "defaul
 
 def actuators_of(vehicle: str = "falcon", *, allocation: str = "qp", thruster_fault: str = "none",
               fault_mode: str = "zero", fault_aware: str = "no", allocation_weights: str = "1,1,1,1,1,1",
-                 thrust_margin: float = 0.8):
+              thrust_margin: float = 0.8):
     """The ``actuators.Actuators`` of the vehicle's [thrusters] table and the fault options."""
     from auvjax import actuators as act
     from auvjax import thrusters

@@ -240,3 +240,25 @@ def test_cli_rows_do_not_depend_on_batch_size_or_chunk(tmp_path):
                    ("cte_rms_m", "cte_rms"), ("cte_final_m", "cte_final")):
         np.testing.assert_array_equal(rows[col].to_numpy(), np.asarray(getattr(res, f))[:12], err_msg=col)
     np.testing.assert_allclose(rows.qp_residual_max, np.asarray(res.qp_residual_max)[:12], rtol=0, atol=1e-12)
+
+
+def test_save_traces_writes_every_stage_record_by_name():
+    """monte_carlo.trace_arrays: a stage's record (thrusters: ``act``, with its per-sample ``period``; sensing:
+    ``est``) becomes one array per field, named by its path and cut to the first K seeds; None stays out."""
+    from auvjax_experiments import monte_carlo as script  # experiments/monte_carlo.py, installed
+
+    from auvjax import actuators, sensing
+
+    n_seeds, steps = 3, 4
+    arr = lambda *shape: np.arange(n_seeds * steps * int(np.prod(shape, dtype=int))).reshape(n_seeds, steps, *shape)  # noqa: E731
+    period = actuators.Period(*(arr(2) for _ in actuators.Period._fields))
+    act = closedloop.ActTrace(arr(6), arr(6), period, arr(), arr())
+    est = sensing.Record(*(arr() for _ in sensing.Record._fields))
+    base = {f: arr() for f in closedloop.Trace._fields if f not in ("act", "est")}
+    out = script.trace_arrays(closedloop.Trace(**base, act=act, est=est), keep=2)
+    assert set(out) == (set(base) | {f"act_{f}" for f in ("u_lo", "u_hi", "fault_index", "fault_t")}
+                        | {f"act_period_{f}" for f in actuators.Period._fields}
+                        | {f"est_{f}" for f in sensing.Record._fields})
+    assert all(a.shape[0] == 2 for a in out.values())
+    np.testing.assert_array_equal(out["act_period_" + actuators.Period._fields[0]], period[0][:2])
+    assert set(script.trace_arrays(closedloop.Trace(**base), keep=2)) == set(base)  # ideal, perfect: no stages
