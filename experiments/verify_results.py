@@ -174,10 +174,9 @@ def slices(seeds: int) -> list[Slice]:
         elif design == "sobol":
             out.append(Slice(cfg, "sensitivity", "sobol, base sample 2", base + ("--n-base", "2"),
                              (Table(os.path.join(folder, "sobol_sample.csv"), "sobol_sample.csv", ()),)))
-    runs = [os.path.join("results", "robustness", "real", r) for r in ("bluerov2_heavy", "bluerov2_heavy_filter100",
-                                                                      "falcon")]  # as docs/robustness.md made it
+    runs = [os.path.join("results", "robustness", "real", r) for r in ("bluerov2_heavy_bias",)]  # as docs/robustness.md
     if os.path.isfile(os.path.join(ROOT, MARGIN)):
-        out.insert(1, Slice(MARGIN, "margin_table", "from its three runs", (*runs, "--out", "OUT/margin.csv"),
+        out.insert(1, Slice(MARGIN, "margin_table", "from its run", (*runs, "--out", "OUT/margin.csv"),
                             (Table(MARGIN, "margin.csv", ("*",)),), quick=True))
     return out
 
