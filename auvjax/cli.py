@@ -371,11 +371,10 @@ def hardware(a) -> None:
     if "thrust_margin" in have:
         number("--thrust-margin", a.thrust_margin, lo=0.0, hi=1.0, lo_open=True)
     if a.actuators == "ideal":
-        for opt, val, default in (("--thruster-fault", a.thruster_fault, "none"), ("--time-scale", a.time_scale, "1"),
-                                  ("--allocation-weights", getattr(a, "allocation_weights", "1,1,1,1,1,1"),
-                                   "1,1,1,1,1,1"), ("--thrust-margin", getattr(a, "thrust_margin", 0.8), 0.8)):
-            if val == "feasible" or (opt != "--time-scale" and val != default):  # a time scale alone is fine
-                raise UsageError(f"{opt} {val} needs --actuators thrusters")
+        for name in ("thruster_fault", "time_scale", "allocation_weights", "thrust_margin"):
+            val = have.get(name, STUDY_OPTIONS[name][0])
+            if val == "feasible" or (name != "time_scale" and _differs(have, name)):  # a time scale alone is fine
+                raise UsageError(f"--{name.replace('_', '-')} {val} needs --actuators thrusters")
         return
     if getattr(a, "plant", "dynamic") != "dynamic":
         raise UsageError(f"--actuators thrusters needs --plant dynamic (forces), got --plant {a.plant}")
@@ -471,6 +470,33 @@ def _vehicle_file(path: str, option: str = "--vehicle"):
         return params.read_vehicle(path)
     except params.VehicleFileError as e:
         raise UsageError(f"{option}: {e}") from None
+
+
+def _differs(opts: dict, name: str) -> bool:
+    return opts.get(name, STUDY_OPTIONS[name][0]) != STUDY_OPTIONS[name][0]
+
+
+def filter_tags(opts: dict) -> list:
+    """The filter's settings that are not the defaults, as labels ("filter angular noise x100", "filter bias",
+    "water redraw"), from a script's options (``vars(args)`` or a config.json's ``options``)."""
+    out = []
+    if _differs(opts, "filter_angular_noise"):
+        out.append(f"filter angular noise x{opts['filter_angular_noise']:g}")
+    if _differs(opts, "filter_bias"):
+        out.append("filter bias")
+    if _differs(opts, "filter_water"):
+        out.append(f"water {opts['filter_water']}")
+    return out
+
+
+def thruster_tags(opts: dict) -> list:
+    """The thrusters' allocation weights and thrust margin where not the defaults, as labels."""
+    out = []
+    if _differs(opts, "allocation_weights"):
+        out.append(f"weights {opts['allocation_weights']}")
+    if _differs(opts, "thrust_margin"):
+        out.append(f"margin {opts['thrust_margin']:g}")
+    return out
 
 
 def tag(value: str) -> str:

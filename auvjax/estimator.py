@@ -167,12 +167,11 @@ def init(s, v, std: InitStd = InitStd(), key=None, b=None, c=None, accel: bool =
     b = jnp.zeros(3, dtype) if b is None else b
     c = jnp.zeros(3, dtype) if c is None else c
     x = jnp.concatenate([s, v, b, c])
-    P = initial_covariance(std, dtype)
+    P = initial_covariance(std, dtype, accel)
     if key is not None:
-        x = x + jnp.sqrt(jnp.diag(P)) * jax.random.normal(key, (N_STATE,), dtype)
+        x = x + jnp.sqrt(jnp.diag(P)[:N_STATE]) * jax.random.normal(key, (N_STATE,), dtype)
     if accel:
         x = jnp.concatenate([x, jnp.zeros(6, dtype)])
-        P = initial_covariance(std, dtype, accel=True)
     return EstState(x, P)
 
 

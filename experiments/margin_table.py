@@ -67,19 +67,8 @@ def table(runs):
         else:
             m = margin.assign(n_qps=0, n_over_tolerance=0)
         m = m.fillna({"n_qps": 0, "n_over_tolerance": 0})
-        sensing = opts["sensors"]
-        k = opts.get("filter_angular_noise", 1.0)
-        if k != 1.0:  # the filter's tuning is part of the sensing
-            sensing = f"{sensing}, filter angular noise x{k:g}"
-        if opts.get("filter_bias", "no") == "yes":
-            sensing = f"{sensing}, filter bias"
-        if opts.get("filter_water", "default") != "default":
-            sensing = f"{sensing}, water {opts['filter_water']}"
-        actuators = opts["actuators"]  # the thrusters' settings where not the defaults
-        if opts.get("allocation_weights", "1,1,1,1,1,1") != "1,1,1,1,1,1":
-            actuators = f"{actuators}, weights {opts['allocation_weights']}"
-        if opts.get("thrust_margin", 0.8) != 0.8:
-            actuators = f"{actuators}, margin {opts['thrust_margin']:g}"
+        sensing = ", ".join([opts["sensors"], *cli.filter_tags(opts)])  # the filter's tuning is part of it
+        actuators = ", ".join([opts["actuators"], *cli.thruster_tags(opts)])
         parts.append(m.assign(vehicle=opts["vehicle"], actuators=actuators, sensing=sensing,
                               n_qps_checked=m.n_qps.astype(int), **{"n_qps_over_1e-6": m.n_over_tolerance.astype(int)}))
     return pd.concat(parts, ignore_index=True)[list(COLUMNS)]

@@ -288,16 +288,9 @@ def figure_title(a) -> str:
     if str(a.time_scale) not in ("1", "1.0"):
         parts.append(f"time scale {a.time_scale}")
     if a.actuators != "ideal":
-        parts.append(f"{a.actuators} ({a.allocation})")
-        if a.allocation_weights != cli.STUDY_OPTIONS["allocation_weights"][0]:
-            parts.append(f"weights {a.allocation_weights}")
-        if a.thrust_margin != cli.STUDY_OPTIONS["thrust_margin"][0]:
-            parts.append(f"margin {a.thrust_margin:g}")
+        parts += [f"{a.actuators} ({a.allocation})", *cli.thruster_tags(vars(a))]
     if a.sensors != "perfect":
-        parts.append(f"sensors {cli.tag(a.sensors)}" + (f", filter angular noise x{a.filter_angular_noise:g}"
-                                                        if a.filter_angular_noise != 1.0 else "")
-                     + (", filter bias" if a.filter_bias == "yes" else "")
-                     + (f", water {a.filter_water}" if a.filter_water != "default" else ""))
+        parts.append(", ".join([f"sensors {cli.tag(a.sensors)}", *cli.filter_tags(vars(a))]))
     if a.held != "none":
         parts.append(f"held {a.held}")
     return ", ".join(parts) + f", {a.seeds} seeds per point"
