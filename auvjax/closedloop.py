@@ -46,7 +46,8 @@ class SimConfig:
     stop_lost_m: 0 (the default) simulates every step. A positive value simulates in chunks of
     ``stop_chunk`` steps (the same ``lax.scan`` of ``step`` inside a ``lax.while_loop``) and skips
     the chunks after the one holding the run's first off-track step (``metrics.off_track`` with
-    this threshold: where it lost the path). Skipped steps record the last simulated pose, held,
+    this threshold, counted from ``stop_after_s``: where it lost the path; ``MCConfig`` requires both
+    to be its loss's). Skipped steps record the last simulated pose, held,
     its cross-track error against the moving reference, zero inputs and forces, and converged
     QPs. The loss and its time are those of the full run, and a run that keeps the path is bit
     for bit the full run (tests/test_sensitivity.py); the other statistics of a lost run are not
@@ -74,6 +75,7 @@ class SimConfig:
     controller: controllers.Controller | str = "paper"  # a name becomes controllers.named(name)
     stop_lost_m: float = 0.0  # > 0: skip the rest of a run once it lost the path (see above)
     stop_chunk: int = 20  # steps simulated between two checks of stop_lost_m
+    stop_after_s: float = metrics.T_SKIP  # s: errors above stop_lost_m count from here (``MCConfig.loss_after_s``)
     actuators: actuators.Actuators | None = None  # None: the exact wrench (ideal); thrusters: ``actuators``
     sensing: SensorConfig | None = None  # None or perfect: the true state; otherwise sensors and EKF (``sensing``)
     est_noise: estimator.ProcessNoise = estimator.ProcessNoise()  # the filter's process noise (sensing on)
@@ -360,7 +362,7 @@ def simulate_traced(cfg: SimConfig, plant_p: VehicleParams, nominal_p: VehiclePa
     def chunk(state):
         i, c, _, buf = state
         c, tr = jax.lax.scan(body, c, ks[i])
-        lost = jnp.any(metrics.off_track(tr.t, tr.s, tr.cte, cfg.stop_lost_m) & (ks[i] < n))
+        lost = jnp.any(metrics.off_track(tr.t, tr.s, tr.cte, cfg.stop_lost_m, cfg.stop_after_s) & (ks[i] < n))
         buf = jax.tree.map(lambda b, a: b.at[i].set(a), buf, tr)
         return i + 1, c, lost, buf
 

@@ -63,6 +63,10 @@ class MCConfig:
             raise ValueError(f"vector_width must be a positive int, got {self.vector_width!r}")
         if not self.loss_threshold_m > 0:
             raise ValueError(f"loss_threshold_m must be positive, got {self.loss_threshold_m!r}")
+        stop = self.sim.stop_lost_m, self.sim.stop_after_s
+        if stop[0] > 0 and stop != (self.loss_threshold_m, self.loss_after_s):
+            raise ValueError(f"a run that stops once lost must stop at its loss: sim.stop_lost_m, stop_after_s {stop} "
+                             f"against loss_threshold_m, loss_after_s {(self.loss_threshold_m, self.loss_after_s)}")
 
 
 class SeedKeys(NamedTuple):

@@ -137,8 +137,9 @@ def sim_config(a, controller):
     from auvjax import controllers
 
     law = controllers.named(controller, inner_gain=a.inner_gain, q_att=a.q_att, q_rate=a.q_rate, obs_gain=a.obs_gain)
-    return cli.study_config(a, stop_lost_m=0.0 if a.mechanism_only or a.timing_only else a.loss_threshold,
-                            qp_structure=not a.dense_qp, controller=law)
+    stop = {} if a.mechanism_only or a.timing_only else dict(stop_lost_m=a.loss_threshold,
+                                                              stop_after_s=cli.loss_after_s(a))
+    return cli.study_config(a, qp_structure=not a.dense_qp, controller=law, **stop)
 
 
 def mechanism(a, controllers):

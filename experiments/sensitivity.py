@@ -192,7 +192,8 @@ def main(argv=None):
 
     # oat, sobol: skip the rest of a lost run (its J is the threshold)
     sim, vehicle = cli.study_config(args, **({} if getattr(args, "full_runs", True) else
-                                             dict(stop_lost_m=args.loss_threshold)))
+                                             dict(stop_lost_m=args.loss_threshold,
+                                                  stop_after_s=cli.loss_after_s(args))))
     cfg = montecarlo.MCConfig(sim=sim, vector_width=args.vector_width, loss_threshold_m=args.loss_threshold,
                               vehicle=vehicle, loss_after_s=cli.loss_after_s(args))
     dist, key, seeds = disturbances.parse(args.disturbance), jax.random.key(args.base_seed), np.arange(args.seeds)

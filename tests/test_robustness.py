@@ -307,3 +307,23 @@ def test_the_figure_title_names_the_vehicle_and_the_hardware():
                                              "--time-scale", "feasible", "--held", "rigid_body", "--seeds", "16"]))
     assert real == ("bluerov2_heavy, raster, random disturbance, dynamic plant, time scale feasible, thrusters (qp), "
                     "sensors default, filter angular noise x100, held rigid_body, 16 seeds per point")
+
+
+def test_a_stopped_run_stops_where_its_loss_counts():
+    """A margin run stops once lost (``SimConfig.stop_lost_m``): the stop must count errors from the loss's
+    ``loss_after_s``, which a slowed path moves (T_SKIP / S). Stopping at 5 s instead froze seeds still closing
+    the start offset and scored them lost (the real-hardware design, S = 0.59); ``MCConfig`` refuses a stop
+    that is not its loss."""
+    sys.path.insert(0, os.path.join(ROOT, "experiments"))
+    import robustness as script
+
+    a = script.build_parser().parse_args(["--vehicle", "bluerov2_heavy", "--actuators", "thrusters",
+                                          "--time-scale", "feasible"])
+    script.validate(a)
+    sim, vehicle = script.sim_config(a, "dob")
+    after = cli.loss_after_s(a)
+    assert after > 8.0 and (sim.stop_lost_m, sim.stop_after_s) == (a.loss_threshold, after)
+    montecarlo.MCConfig(sim=sim, loss_threshold_m=a.loss_threshold, vehicle=vehicle, loss_after_s=after)
+    for bad in (dict(loss_after_s=5.0), dict(loss_threshold_m=2.0, loss_after_s=after)):
+        with pytest.raises(ValueError, match="must stop at its loss"):
+            montecarlo.MCConfig(sim=sim, vehicle=vehicle, **{"loss_threshold_m": a.loss_threshold, **bad})
