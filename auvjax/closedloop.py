@@ -17,7 +17,7 @@ from auvjax.trajectories import RASTER, Trajectory
 
 PLANTS = ("kinematic", "dynamic")
 INVERSIONS = ("stage", "hold")
-CONTROLLERS = controllers.NAMES  # ("paper", "innerloop", "attitude", "dob")
+CONTROLLERS = controllers.NAMES  # ("paper", "innerloop", "attitude", "dob", "dob_attitude")
 
 
 # The solver settings for the MPC QPs: ADMM penalty rho = 0.05 instead of the generic 0.1. After 25
@@ -36,8 +36,9 @@ class SimConfig:
     state at every RK4 stage of the period (continuous dynamic inversion, the default);
     "hold" evaluates it once at the sampling instant and holds tau over the period.
 
-    controller: the controller value (``controllers``: ``Paper``, ``InnerLoop``, ``Attitude``, ``Observed``),
-    with its own gains, or its name ("paper", "innerloop", "attitude", "dob"; ``controllers.named``), which
+    controller: the controller value (``controllers``: ``Paper``, ``InnerLoop``, ``Attitude``, ``Observed``,
+        ``ObservedAttitude``),
+    with its own gains, or its name ("paper", "innerloop", "attitude", "dob", "dob_attitude"; ``controllers.named``), which
     stands for the value with the default gains. "paper" is Algorithm 1 as published; the variants
     (docs/robustness.md) keep the MPC and the solver and change what happens around them. A name is
     replaced by its value when the config is made. ``inversion="hold"`` is ``Paper(hold=True)``: either

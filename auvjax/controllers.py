@@ -17,6 +17,7 @@ sensors are in the loop). A value carries its own gains and is static under ``ji
 - ``Observed`` (``dob``): ``InnerLoop`` minus a disturbance observer's estimate of the lumped model residual
   (``observer``, bandwidth L = ``obs_gain`` 1/s per axis, its state integrated with the plant's by RK4):
   tau = ``inversion.tau_dob``. On the kinematic plant it is ``InnerLoop`` (no forces).
+- ``ObservedAttitude`` (``dob_attitude``): ``Observed`` plus ``Attitude``'s cost terms (generic QP path).
 
 None of the variants but ``Paper`` is in the paper (docs/robustness.md). A new variant is a new value.
 """
@@ -99,6 +100,11 @@ def _gain_check(name: str, gain: float, T: float, substeps: int) -> None:
         raise ValueError(f"{name} must be in (0, 2 substeps / T] = (0, {2.0 * substeps / T:g}] 1/s, got {gain!r}")
 
 
+def _weights_check(q_att: float, q_rate: float) -> None:
+    if not (q_att >= 0.0 and q_rate >= 0.0):
+        raise ValueError(f"q_att and q_rate must be >= 0, got {q_att!r}, {q_rate!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class InnerLoop:
     """An inner velocity loop of gain K = ``inner_gain`` (1/s) around eq. (52) at every RK4 stage, v_ref
@@ -149,8 +155,7 @@ class Attitude(InnerLoop):
 
     def validate(self, T: float, substeps: int) -> None:
         super().validate(T, substeps)
-        if not (self.q_att >= 0.0 and self.q_rate >= 0.0):
-            raise ValueError(f"q_att and q_rate must be >= 0, got {self.q_att!r}, {self.q_rate!r}")
+        _weights_check(self.q_att, self.q_rate)
 
     def cost(self, m: MPCConfig) -> mpc.AttitudeCost | None:
         """The extra cost terms; yaw reference: the initial heading."""
@@ -199,9 +204,27 @@ class Observed(InnerLoop):
         return observer.estimate(c.nominal_p, self.obs_gain, v, z)
 
 
-VARIANTS = (Paper, InnerLoop, Attitude, Observed)
-Controller = Paper | InnerLoop | Attitude | Observed
-NAMES = tuple(k.name for k in VARIANTS)  # ("paper", "innerloop", "attitude", "dob"): the CLI's --controller
+@dataclasses.dataclass(frozen=True)
+class ObservedAttitude(Observed):
+    """``Observed`` plus ``Attitude``'s cost (``mpc.AttitudeCost``): the observer cancels the model residual, the
+    attitude terms bring roll and pitch back to level when saturated thrusters have let them go (the real-hardware
+    margin study, docs/robustness.md)."""
+
+    name: ClassVar[str] = "dob_attitude"
+    structured: ClassVar[bool] = False  # H depends on the attitude: the generic QP path
+    q_att: float = 1.0
+    q_rate: float = 1.0
+
+    def validate(self, T: float, substeps: int) -> None:
+        super().validate(T, substeps)
+        _weights_check(self.q_att, self.q_rate)
+
+    cost = Attitude.cost
+
+
+VARIANTS = (Paper, InnerLoop, Attitude, Observed, ObservedAttitude)
+Controller = Paper | InnerLoop | Attitude | Observed | ObservedAttitude
+NAMES = tuple(k.name for k in VARIANTS)  # ("paper", "innerloop", "attitude", "dob", "dob_attitude"): --controller
 
 
 def named(name: str, *, hold: bool = False, inner_gain: float = 10.0, q_att: float = 1.0, q_rate: float = 1.0,
@@ -215,4 +238,6 @@ def named(name: str, *, hold: bool = False, inner_gain: float = 10.0, q_att: flo
         return Attitude(inner_gain=inner_gain, q_att=q_att, q_rate=q_rate)
     if name == "dob":
         return Observed(inner_gain=inner_gain, obs_gain=obs_gain)
+    if name == "dob_attitude":
+        return ObservedAttitude(inner_gain=inner_gain, obs_gain=obs_gain, q_att=q_att, q_rate=q_rate)
     raise ValueError(f"controller must be one of {NAMES}, got {name!r}")

@@ -268,7 +268,8 @@ def gradient_bars(grad, path: str) -> None:
     plt.close(fig)
 
 
-CONTROLLER_COLORS = {"paper": "tab:red", "innerloop": "tab:blue", "attitude": "tab:green", "dob": "tab:purple"}
+CONTROLLER_COLORS = {"paper": "tab:red", "innerloop": "tab:blue", "attitude": "tab:green", "dob": "tab:purple",
+                     "dob_attitude": "tab:orange"}
 
 
 def margin(df, title: str, path: str) -> None:

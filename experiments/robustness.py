@@ -53,16 +53,17 @@ def build_parser():
                    help="errors held at every point, the nominal one included: a --param-error spec of "
                         "monte_carlo.py (offsets such as cob_offset=0.01 in metres), or 'rigid_body' for "
                         f"the rigid body at measurement accuracy ({params.RIGID_BODY})")
-    p.add_argument("--controllers", default=",".join(cli.CONTROLLERS), help="comma-separated controller variants")
+    p.add_argument("--controllers", default=",".join(cli.CONTROLLERS[:4]),
+                   help=f"comma-separated controller variants, from {', '.join(cli.CONTROLLERS)}")
     cli.add_study_options(p, ("loss_threshold",))
     p.add_argument("--inner-gain", type=float, default=10.0, help="K (1/s) of the inner velocity loop")
     p.add_argument("--obs-gain", type=float, default=2.0,
-                   help="dob variant: disturbance-observer bandwidth L (1/s) per axis")
-    p.add_argument("--q-att", type=float, default=1.0, help="attitude variant: weight on roll, pitch, yaw error")
-    p.add_argument("--q-rate", type=float, default=1.0, help="attitude variant: weight on the angular rates")
+                   help="dob and dob_attitude: disturbance-observer bandwidth L (1/s) per axis")
+    p.add_argument("--q-att", type=float, default=1.0, help="attitude and dob_attitude: weight on roll, pitch, yaw error")
+    p.add_argument("--q-rate", type=float, default=1.0, help="attitude and dob_attitude: weight on the angular rates")
     cli.add_study_options(p, ("trajectory", "disturbance", "plant", "vehicle", "dtype", "qp_iters"))
     p.add_argument("--dense-qp", action="store_true",
-                   help="solve every QP with the generic dense path (the attitude variant always does: its H "
+                   help="solve every QP with the generic dense path (attitude and dob_attitude always do: their H "
                         "depends on the attitude); default: the structured constant-H path where it applies")
     cli.add_study_options(p, ("steps",))
     g = p.add_argument_group("hardware (docs/thrusters.md)")

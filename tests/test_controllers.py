@@ -27,7 +27,9 @@ from auvjax import (
 from auvjax.params import FALCON
 
 STEPS = 140  # 70 s: the first leg and the first sharp turn of the raster (t = 60 s)
-CONTROLLERS = closedloop.CONTROLLERS
+# the closed-loop runs below: dob_attitude is Observed's law with Attitude's cost, each run here (the composition
+# is tested without a run of its own: one more compiled loop would cost the suite about 30 s)
+CONTROLLERS = tuple(c for c in closedloop.CONTROLLERS if c != "dob_attitude")
 # all added-mass and damping coefficients of the plant x 1.05: the paper's controller loses the path
 HEAVY = FALCON._replace(**{n: 1.05 * getattr(FALCON, n)
                            for n in params.ADDED_MASS + params.LINEAR_DAMPING + params.QUADRATIC_DAMPING})
@@ -210,7 +212,7 @@ def test_bad_controller_settings_are_clear_errors():
 
 def test_a_controller_name_is_its_value_with_the_default_gains():
     """SimConfig holds the controller value; a name stands for controllers.named(name); "hold" is Paper(hold=True)."""
-    for name in CONTROLLERS:
+    for name in closedloop.CONTROLLERS:
         cfg = closedloop.SimConfig(controller=name)
         assert cfg == closedloop.SimConfig(controller=controllers.named(name)) and cfg.controller.name == name
         assert hash(cfg) == hash(closedloop.SimConfig(controller=controllers.named(name)))  # static under jit
@@ -221,6 +223,22 @@ def test_a_controller_name_is_its_value_with_the_default_gains():
     assert controllers.named("attitude", q_att=0.5).cost(closedloop.PAPER_MPC).q_att == 0.5
     with pytest.raises(ValueError, match="obs_gain must be in"):
         closedloop.SimConfig(controller=controllers.Observed(obs_gain=0.0))
+    with pytest.raises(ValueError, match="q_att and q_rate"):
+        closedloop.SimConfig(controller=controllers.ObservedAttitude(q_rate=-1.0))
+
+
+def test_dob_attitude_is_the_observer_law_with_the_attitude_cost():
+    """dob_attitude = dob's wrench, observer and v(k-1) (the same methods) + attitude's cost terms with the
+    same weights (the same AttitudeCost), on the generic QP path (its H follows the attitude)."""
+    da = controllers.named("dob_attitude", inner_gain=8.0, obs_gain=3.0, q_att=0.5, q_rate=2.0)
+    dob = controllers.named("dob", inner_gain=8.0, obs_gain=3.0)
+    att = controllers.named("attitude", inner_gain=8.0, q_att=0.5, q_rate=2.0)
+    m = closedloop.PAPER_MPC
+    assert da.cost(m) == att.cost(m) == mpc.AttitudeCost(q_att=0.5, q_rate=2.0, yaw_ref=m.s0[5])
+    assert dob.cost(m) is None and not da.structured and dob.structured
+    for method in ("tau_at", "tau0", "advance", "wrench", "z0", "observe", "dhat_of", "v_prev"):
+        assert getattr(type(da), method) is getattr(controllers.Observed, method), method
+    assert (da.inner_gain, da.obs_gain) == (dob.inner_gain, dob.obs_gain)
     with pytest.raises(ValueError, match="or a controllers value"):
         closedloop.SimConfig(controller=3)
 
