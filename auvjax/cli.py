@@ -87,7 +87,8 @@ MAX_STEPS = 100_000
 SEED_SPACE = 2**32  # fold_in folds 32-bit data: seed indices beyond it would repeat
 
 OUTPUT_ONLY = runstore.OUTPUT_ONLY  # the options that are not part of a run's identity (defined with it)
-CONTROLLERS = ("paper", "innerloop", "attitude", "dob", "dob_attitude")  # closedloop.CONTROLLERS (a test keeps them equal)
+# closedloop.CONTROLLERS (a test keeps them equal)
+CONTROLLERS = ("paper", "innerloop", "attitude", "dob", "dob_attitude")
 VEHICLES = ("falcon", "bluerov2_heavy")  # the files in auvjax/vehicles/
 
 

@@ -37,11 +37,10 @@ class SimConfig:
     "hold" evaluates it once at the sampling instant and holds tau over the period.
 
     controller: the controller value (``controllers``: ``Paper``, ``InnerLoop``, ``Attitude``, ``Observed``,
-        ``ObservedAttitude``),
-    with its own gains, or its name ("paper", "innerloop", "attitude", "dob", "dob_attitude"; ``controllers.named``), which
-    stands for the value with the default gains. "paper" is Algorithm 1 as published; the variants
-    (docs/robustness.md) keep the MPC and the solver and change what happens around them. A name is
-    replaced by its value when the config is made. ``inversion="hold"`` is ``Paper(hold=True)``: either
+    ``ObservedAttitude``) with its own gains, or its name ("paper", "innerloop", "attitude", "dob",
+    "dob_attitude"; ``controllers.named``), which stands for the value with the default gains. "paper" is
+    Algorithm 1 as published; the variants (docs/robustness.md) keep the MPC and the solver and change
+    what happens around them. A name is replaced by its value when the config is made. ``inversion="hold"`` is ``Paper(hold=True)``: either
     sets both.
 
     stop_lost_m: 0 (the default) simulates every step. A positive value simulates in chunks of

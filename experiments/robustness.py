@@ -59,7 +59,8 @@ def build_parser():
     p.add_argument("--inner-gain", type=float, default=10.0, help="K (1/s) of the inner velocity loop")
     p.add_argument("--obs-gain", type=float, default=2.0,
                    help="dob and dob_attitude: disturbance-observer bandwidth L (1/s) per axis")
-    p.add_argument("--q-att", type=float, default=1.0, help="attitude and dob_attitude: weight on roll, pitch, yaw error")
+    p.add_argument("--q-att", type=float, default=1.0,
+                   help="attitude and dob_attitude: weight on roll, pitch, yaw error")
     p.add_argument("--q-rate", type=float, default=1.0, help="attitude and dob_attitude: weight on the angular rates")
     cli.add_study_options(p, ("trajectory", "disturbance", "plant", "vehicle", "dtype", "qp_iters"))
     p.add_argument("--dense-qp", action="store_true",
