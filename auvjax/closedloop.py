@@ -40,8 +40,8 @@ class SimConfig:
     ``ObservedAttitude``) with its own gains, or its name ("paper", "innerloop", "attitude", "dob",
     "dob_attitude"; ``controllers.named``), which stands for the value with the default gains. "paper" is
     Algorithm 1 as published; the variants (docs/robustness.md) keep the MPC and the solver and change
-    what happens around them. A name is replaced by its value when the config is made. ``inversion="hold"`` is ``Paper(hold=True)``: either
-    sets both.
+    what happens around them. A name is replaced by its value when the config is made.
+    ``inversion="hold"`` is ``Paper(hold=True)``: either sets both.
 
     stop_lost_m: 0 (the default) simulates every step. A positive value simulates in chunks of
     ``stop_chunk`` steps (the same ``lax.scan`` of ``step`` inside a ``lax.while_loop``) and skips
