@@ -100,11 +100,6 @@ def _gain_check(name: str, gain: float, T: float, substeps: int) -> None:
         raise ValueError(f"{name} must be in (0, 2 substeps / T] = (0, {2.0 * substeps / T:g}] 1/s, got {gain!r}")
 
 
-def _weights_check(q_att: float, q_rate: float) -> None:
-    if not (q_att >= 0.0 and q_rate >= 0.0):
-        raise ValueError(f"q_att and q_rate must be >= 0, got {q_att!r}, {q_rate!r}")
-
-
 @dataclasses.dataclass(frozen=True)
 class InnerLoop:
     """An inner velocity loop of gain K = ``inner_gain`` (1/s) around eq. (52) at every RK4 stage, v_ref
@@ -144,22 +139,30 @@ class InnerLoop:
 
 
 @dataclasses.dataclass(frozen=True)
-class Attitude(InnerLoop):
-    """``InnerLoop`` plus ``mpc.AttitudeCost``: ``q_att`` (1/rad^2) on predicted roll, pitch and yaw - yaw(0),
-    ``q_rate`` (s^2/rad^2) on predicted angular rates."""
+class _AttitudeTerms:
+    """The cost terms ``mpc.AttitudeCost`` added to a law (first base of ``Attitude`` and ``ObservedAttitude``):
+    ``q_att`` (1/rad^2) on predicted roll, pitch and yaw - yaw(0), ``q_rate`` (s^2/rad^2) on predicted angular
+    rates."""
 
-    name: ClassVar[str] = "attitude"
     structured: ClassVar[bool] = False  # H depends on the attitude: the generic QP path
     q_att: float = 1.0
     q_rate: float = 1.0
 
     def validate(self, T: float, substeps: int) -> None:
         super().validate(T, substeps)
-        _weights_check(self.q_att, self.q_rate)
+        if not (self.q_att >= 0.0 and self.q_rate >= 0.0):
+            raise ValueError(f"q_att and q_rate must be >= 0, got {self.q_att!r}, {self.q_rate!r}")
 
     def cost(self, m: MPCConfig) -> mpc.AttitudeCost | None:
         """The extra cost terms; yaw reference: the initial heading."""
         return mpc.AttitudeCost(q_att=self.q_att, q_rate=self.q_rate, yaw_ref=m.s0[5])
+
+
+@dataclasses.dataclass(frozen=True)
+class Attitude(_AttitudeTerms, InnerLoop):
+    """``InnerLoop`` plus the attitude cost terms (``_AttitudeTerms``)."""
+
+    name: ClassVar[str] = "attitude"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,21 +208,12 @@ class Observed(InnerLoop):
 
 
 @dataclasses.dataclass(frozen=True)
-class ObservedAttitude(Observed):
-    """``Observed`` plus ``Attitude``'s cost (``mpc.AttitudeCost``): the observer cancels the model residual, the
-    attitude terms bring roll and pitch back to level when saturated thrusters have let them go (the real-hardware
-    margin study, docs/robustness.md)."""
+class ObservedAttitude(_AttitudeTerms, Observed):
+    """``Observed`` plus the attitude cost terms (``_AttitudeTerms``, as ``Attitude`` has them): the observer
+    cancels the model residual, the attitude terms bring roll and pitch back to level when saturated thrusters
+    have let them go (the real-hardware margin study, docs/robustness.md)."""
 
     name: ClassVar[str] = "dob_attitude"
-    structured: ClassVar[bool] = False  # H depends on the attitude: the generic QP path
-    q_att: float = 1.0
-    q_rate: float = 1.0
-
-    def validate(self, T: float, substeps: int) -> None:
-        super().validate(T, substeps)
-        _weights_check(self.q_att, self.q_rate)
-
-    cost = Attitude.cost
 
 
 VARIANTS = (Paper, InnerLoop, Attitude, Observed, ObservedAttitude)
