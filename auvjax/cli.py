@@ -89,6 +89,7 @@ SEED_SPACE = 2**32  # fold_in folds 32-bit data: seed indices beyond it would re
 OUTPUT_ONLY = runstore.OUTPUT_ONLY  # the options that are not part of a run's identity (defined with it)
 # closedloop.CONTROLLERS (a test keeps them equal)
 CONTROLLERS = ("paper", "innerloop", "attitude", "dob", "dob_attitude")
+MARGIN_CONTROLLERS = CONTROLLERS[:4]  # robustness.py's default: the controllers of the ideal-hardware margin study
 VEHICLES = ("falcon", "bluerov2_heavy")  # the files in auvjax/vehicles/
 
 

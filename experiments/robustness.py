@@ -53,7 +53,7 @@ def build_parser():
                    help="errors held at every point, the nominal one included: a --param-error spec of "
                         "monte_carlo.py (offsets such as cob_offset=0.01 in metres), or 'rigid_body' for "
                         f"the rigid body at measurement accuracy ({params.RIGID_BODY})")
-    p.add_argument("--controllers", default=",".join(cli.CONTROLLERS[:4]),
+    p.add_argument("--controllers", default=",".join(cli.MARGIN_CONTROLLERS),
                    help=f"comma-separated controller variants, from {', '.join(cli.CONTROLLERS)}")
     cli.add_study_options(p, ("loss_threshold",))
     p.add_argument("--inner-gain", type=float, default=10.0, help="K (1/s) of the inner velocity loop")

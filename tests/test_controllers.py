@@ -27,8 +27,8 @@ from auvjax import (
 from auvjax.params import FALCON
 
 STEPS = 140  # 70 s: the first leg and the first sharp turn of the raster (t = 60 s)
-# the closed-loop runs below: dob_attitude is Observed's law with Attitude's cost, each run here (the composition
-# is tested without a run of its own: one more compiled loop would cost the suite about 30 s)
+# the controllers run in closed loop below; dob_attitude (Observed's law with Attitude's cost, both run here) is
+# tested as that composition, without a run of its own (one more compiled loop would cost the suite about 30 s)
 CONTROLLERS = tuple(c for c in closedloop.CONTROLLERS if c != "dob_attitude")
 # all added-mass and damping coefficients of the plant x 1.05: the paper's controller loses the path
 HEAVY = FALCON._replace(**{n: 1.05 * getattr(FALCON, n)

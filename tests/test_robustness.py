@@ -311,9 +311,9 @@ def test_the_figure_title_names_the_vehicle_and_the_hardware():
 
 def test_a_stopped_run_stops_where_its_loss_counts():
     """A margin run stops once lost (``SimConfig.stop_lost_m``): the stop must count errors from the loss's
-    ``loss_after_s``, which a slowed path moves (T_SKIP / S). Stopping at 5 s instead froze seeds still closing
-    the start offset and scored them lost (the real-hardware design, S = 0.59); ``MCConfig`` refuses a stop
-    that is not its loss."""
+    ``loss_after_s``, which a slowed path moves (T_SKIP / S, 8.1 s for the BlueROV2 Heavy at its feasible
+    S = 0.617): a stop at 5 s would freeze seeds still closing the start offset and score them lost.
+    ``MCConfig`` refuses a stop that is not its loss."""
     sys.path.insert(0, os.path.join(ROOT, "experiments"))
     import robustness as script
 
