@@ -46,8 +46,8 @@ class SimConfig:
     stop_lost_m: 0 (the default) simulates every step. A positive value simulates in chunks of
     ``stop_chunk`` steps (the same ``lax.scan`` of ``step`` inside a ``lax.while_loop``) and skips
     the chunks after the one holding the run's first off-track step (``metrics.off_track`` with
-    this threshold, counted from ``stop_after_s``: where it lost the path; ``MCConfig`` requires both
-    to be its loss's). Skipped steps record the last simulated pose, held,
+    this threshold, counted from ``stop_after_s``: where it lost the path; ``MCConfig.stop_when_lost``
+    sets both to its loss's). Skipped steps record the last simulated pose, held,
     its cross-track error against the moving reference, zero inputs and forces, and converged
     QPs. The loss and its time are those of the full run, and a run that keeps the path is bit
     for bit the full run (tests/test_sensitivity.py); the other statistics of a lost run are not

@@ -57,16 +57,24 @@ class MCConfig:
     loss_threshold_m: float = 5.0
     vehicle: VehicleParams = FALCON  # the nominal model; each seed's plant perturbs it by param_error
     loss_after_s: float = metrics.T_SKIP  # s: losses count from here (a slowed path: T_SKIP / its time scale)
+    stop_when_lost: bool = False  # skip the rest of a run once it is lost (``run_sim``)
 
     def __post_init__(self):
         if self.vector_width < 1:
             raise ValueError(f"vector_width must be a positive int, got {self.vector_width!r}")
         if not self.loss_threshold_m > 0:
             raise ValueError(f"loss_threshold_m must be positive, got {self.loss_threshold_m!r}")
-        stop = self.sim.stop_lost_m, self.sim.stop_after_s
-        if stop[0] > 0 and stop != (self.loss_threshold_m, self.loss_after_s):
-            raise ValueError(f"a run that stops once lost must stop at its loss: sim.stop_lost_m, stop_after_s {stop} "
-                             f"against loss_threshold_m, loss_after_s {(self.loss_threshold_m, self.loss_after_s)}")
+        if self.sim.stop_lost_m > 0:
+            raise ValueError("a Monte Carlo run stops at its own loss: set MCConfig.stop_when_lost, "
+                             "not sim.stop_lost_m")
+
+    @property
+    def run_sim(self) -> closedloop.SimConfig:
+        """The closed loop each seed runs: ``sim``, stopped once lost (``SimConfig.stop_lost_m``) at this
+        config's loss (threshold and ``loss_after_s``) where ``stop_when_lost``."""
+        if not self.stop_when_lost:
+            return self.sim
+        return dataclasses.replace(self.sim, stop_lost_m=self.loss_threshold_m, stop_after_s=self.loss_after_s)
 
 
 class SeedKeys(NamedTuple):
@@ -325,7 +333,7 @@ def _trace_seed(cfg: MCConfig, dist, base_key, seed, fractions=None) -> closedlo
     keys = seed_keys(base_key, seed)
     scales = draw_scales(keys.params, cfg.param_error, fractions)
     plant = perturb(jax.tree.map(jnp.asarray, cfg.vehicle), cfg.param_error, scales)
-    return closedloop.simulate_traced(cfg.sim, plant, cfg.vehicle, dist, keys.disturbance)
+    return closedloop.simulate_traced(cfg.run_sim, plant, cfg.vehicle, dist, keys.disturbance)
 
 
 _traces_jit = jax.jit(lambda cfg, dist, key, seeds: jax.vmap(lambda i: _trace_seed(cfg, dist, key, i))(seeds),
@@ -341,7 +349,7 @@ def run_seed_scaled(cfg: MCConfig, dist: DisturbanceParams, base_key, seed, name
     """One seed with given plant scale factors (coefficient ``names[i]`` times ``scales[i]``, not drawn):
     the seed's disturbance key and ``run_seed``'s reduction, for sensitivity designs. ``cfg.param_error`` is unused."""
     plant = perturb(jax.tree.map(jnp.asarray, cfg.vehicle), tuple((n, 0.0) for n in names), scales)
-    tr = closedloop.simulate_traced(cfg.sim, plant, cfg.vehicle, dist, seed_keys(base_key, seed).disturbance)
+    tr = closedloop.simulate_traced(cfg.run_sim, plant, cfg.vehicle, dist, seed_keys(base_key, seed).disturbance)
     return reduce_trace(cfg, scales, tr)
 
 

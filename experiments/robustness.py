@@ -134,14 +134,21 @@ def validate(a):
 
 
 def sim_config(a, controller):
-    """(SimConfig, vehicle) of one controller; a run stops once lost (SimConfig.stop_lost_m): its loss and
-    time to loss are the full run's."""
+    """(SimConfig, vehicle) of one controller."""
     from auvjax import controllers
 
     law = controllers.named(controller, inner_gain=a.inner_gain, q_att=a.q_att, q_rate=a.q_rate, obs_gain=a.obs_gain)
-    stop = {} if a.mechanism_only or a.timing_only else dict(stop_lost_m=a.loss_threshold,
-                                                              stop_after_s=cli.loss_after_s(a))
-    return cli.study_config(a, qp_structure=not a.dense_qp, controller=law, **stop)
+    return cli.study_config(a, qp_structure=not a.dense_qp, controller=law)
+
+
+def mc_config(a, controller, names):
+    """The margin study's ``MCConfig`` of one controller: a run stops once lost (``MCConfig.stop_when_lost``),
+    so its loss and time to loss are the full run's."""
+    from auvjax import montecarlo
+
+    sim, vehicle = sim_config(a, controller)
+    return montecarlo.MCConfig(sim=sim, param_error=names, loss_threshold_m=a.loss_threshold, vehicle=vehicle,
+                               loss_after_s=cli.loss_after_s(a), stop_when_lost=True)
 
 
 def mechanism(a, controllers):
@@ -250,15 +257,10 @@ def main(argv=None):
 
     from tqdm import tqdm
 
-    from auvjax import check, disturbances, io, montecarlo, robustness, runstore
+    from auvjax import check, disturbances, io, robustness, runstore
 
     names = robustness.param_error(groups, args.held_error)
-    configs = {}
-    for c in controllers:
-        sim, vehicle = sim_config(args, c)
-        configs[c] = montecarlo.MCConfig(sim=sim, param_error=names,
-                                         loss_threshold_m=args.loss_threshold, vehicle=vehicle,
-                                         loss_after_s=cli.loss_after_s(args))
+    configs = {c: mc_config(args, c, names) for c in controllers}
     tol = check.TOLERANCE[args.dtype]
     n_check = cli.checked_seeds(args.check, args.seeds)
     store = runstore.RunStore.open(args.out, TOOL, options, outputs=OUTPUTS, resume=out_state.resume)
@@ -271,6 +273,7 @@ def main(argv=None):
                               store=store, saved=store.completed() if out_state.resume else (), progress=bar.update,
                               held=args.held_error)
     bar.close()
+    vehicle = configs[controllers[-1]].vehicle  # the nominal model (every controller's is the same)
     config = run_record(args, options, commit, vehicle, m, time.time() - t0, groups, tol)
     io.write_csv(m.margin, os.path.join(args.out, "margin.csv"))
     io.write_csv(m.per_seed, os.path.join(args.out, "per_seed.csv"))

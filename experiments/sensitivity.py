@@ -69,7 +69,7 @@ def _common(p, cmd):
     if cmd != "grad":
         p.add_argument("--full-runs", action="store_true",
                        help="simulate a run to its end after it lost the path (default: skip the rest once "
-                            "lost, closedloop.SimConfig.stop_lost_m; a lost run counts as the threshold either way, "
+                            "lost, montecarlo.MCConfig.stop_when_lost; a lost run counts as the threshold either way, "
                             "and 'diverged' then counts only divergence by the time of the loss)")
     cli.add_devices_option(p)
     p.add_argument("--out", default=os.path.join("results", "sensitivity"),
@@ -191,11 +191,10 @@ def main(argv=None):
     from auvjax import sensitivity as sens
 
     # oat, sobol: skip the rest of a lost run (its J is the threshold)
-    sim, vehicle = cli.study_config(args, **({} if getattr(args, "full_runs", True) else
-                                             dict(stop_lost_m=args.loss_threshold,
-                                                  stop_after_s=cli.loss_after_s(args))))
+    sim, vehicle = cli.study_config(args)
     cfg = montecarlo.MCConfig(sim=sim, vector_width=args.vector_width, loss_threshold_m=args.loss_threshold,
-                              vehicle=vehicle, loss_after_s=cli.loss_after_s(args))
+                              vehicle=vehicle, loss_after_s=cli.loss_after_s(args),
+                              stop_when_lost=not getattr(args, "full_runs", True))
     dist, key, seeds = disturbances.parse(args.disturbance), jax.random.key(args.base_seed), np.arange(args.seeds)
     names = [c for c, _ in prm]
     total = {"oat": len(prm) * args.points if args.cmd == "oat" else 0,

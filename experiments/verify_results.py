@@ -177,7 +177,7 @@ def slices(seeds: int) -> list[Slice]:
     runs = [os.path.join("results", "robustness", "real", r)  # as docs/robustness.md
             for r in ("bluerov2_heavy_dob_attitude", "bluerov2_heavy_stopfix", "falcon_dob_attitude")]
     if os.path.isfile(os.path.join(ROOT, MARGIN)):
-        out.insert(1, Slice(MARGIN, "margin_table", "from its run", (*runs, "--out", "OUT/margin.csv"),
+        out.insert(1, Slice(MARGIN, "margin_table", "from its runs", (*runs, "--out", "OUT/margin.csv"),
                             (Table(MARGIN, "margin.csv", ("*",)),), quick=True))
     return out
 

@@ -1,5 +1,6 @@
 """Loss-of-tracking detection, the margin study's intervals and grids, and experiments/robustness.py end to end."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -310,20 +311,22 @@ def test_the_figure_title_names_the_vehicle_and_the_hardware():
 
 
 def test_a_stopped_run_stops_where_its_loss_counts():
-    """A margin run stops once lost (``SimConfig.stop_lost_m``): the stop must count errors from the loss's
+    """A margin run stops once lost (``MCConfig.stop_when_lost``): the stop must count errors from the loss's
     ``loss_after_s``, which a slowed path moves (T_SKIP / S, 8.1 s for the BlueROV2 Heavy at its feasible
     S = 0.617): a stop at 5 s would freeze seeds still closing the start offset and score them lost.
-    ``MCConfig`` refuses a stop that is not its loss."""
+    ``MCConfig`` derives the stop from its loss and refuses one set on the closed loop by hand."""
     sys.path.insert(0, os.path.join(ROOT, "experiments"))
     import robustness as script
 
     a = script.build_parser().parse_args(["--vehicle", "bluerov2_heavy", "--actuators", "thrusters",
                                           "--time-scale", "feasible"])
     script.validate(a)
-    sim, vehicle = script.sim_config(a, "dob")
+    cfg = script.mc_config(a, "dob", robustness.PARAM_ERROR)
     after = cli.loss_after_s(a)
-    assert after > 8.0 and (sim.stop_lost_m, sim.stop_after_s) == (a.loss_threshold, after)
-    montecarlo.MCConfig(sim=sim, loss_threshold_m=a.loss_threshold, vehicle=vehicle, loss_after_s=after)
-    for bad in (dict(loss_after_s=5.0), dict(loss_threshold_m=2.0, loss_after_s=after)):
-        with pytest.raises(ValueError, match="must stop at its loss"):
-            montecarlo.MCConfig(sim=sim, vehicle=vehicle, **{"loss_threshold_m": a.loss_threshold, **bad})
+    assert after > 8.0 and (cfg.loss_threshold_m, cfg.loss_after_s) == (a.loss_threshold, after)
+    assert cfg.stop_when_lost and cfg.sim.stop_lost_m == 0.0
+    assert (cfg.run_sim.stop_lost_m, cfg.run_sim.stop_after_s) == (a.loss_threshold, after)
+    assert dataclasses.replace(cfg.run_sim, stop_lost_m=0.0, stop_after_s=5.0) == cfg.sim  # nothing else differs
+    assert dataclasses.replace(cfg, stop_when_lost=False).run_sim is cfg.sim
+    with pytest.raises(ValueError, match="set MCConfig.stop_when_lost"):
+        montecarlo.MCConfig(sim=cfg.run_sim)

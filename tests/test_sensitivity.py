@@ -79,15 +79,15 @@ def test_oat_at_scale_one_equals_the_nominal_monte_carlo_run():
 
 
 def test_stopping_lost_runs_keeps_loss_and_tracked_runs_bit_for_bit():
-    """``SimConfig.stop_lost_m`` (what oat and sobol use) skips a run's chunks after the one where it
-    lost the path: the lost flags are the full runs', a run that keeps the path is the full run
-    bit for bit (the same scan of ``step``, chunked), and a lost run skips its QPs. Chunks of 4 steps
-    here: a -50 % X_dvx error loses the path at 5 s (step 10, chunk 2), so chunk 3 is skipped."""
+    """``MCConfig.stop_when_lost`` (``SimConfig.stop_lost_m`` at the loss; what oat and sobol use) skips a
+    run's chunks after the one where it lost the path: the lost flags are the full runs', a run that keeps
+    the path is the full run bit for bit (the same scan of ``step``, chunked), and a lost run skips its
+    QPs. Chunks of 4 steps here: a -50 % X_dvx error loses the path at 5 s (step 10, chunk 2), so chunk 3 is skipped."""
     seeds = np.arange(2)
     design = sensitivity.oat_design(sensitivity.parameters("X_dvx", expand_groups=False), [0.5, 1.0, 1.5])
     full = sensitivity.evaluate(CFG, DIST, KEY, seeds, design, BATCH)
-    sim = dataclasses.replace(SIM, stop_lost_m=5.0, stop_chunk=4)
-    stop = sensitivity.evaluate(montecarlo.MCConfig(sim=sim), DIST, KEY, seeds, design, BATCH)
+    sim = dataclasses.replace(SIM, stop_chunk=4)
+    stop = sensitivity.evaluate(montecarlo.MCConfig(sim=sim, stop_when_lost=True), DIST, KEY, seeds, design, BATCH)
     assert full.lost[0].all() and not full.lost[1].any()  # both kinds of run are exercised
     np.testing.assert_array_equal(stop.lost, full.lost)
     ok = ~full.lost
