@@ -46,6 +46,14 @@ def test_point_row_by_hand():
 
 
 def test_estimation_script_tiny(tmp_path):
+    # the direct run first: the script's perfect point is the same program (its in-memory cache is cleared
+    # after each point, so run after the script this one would be traced again)
+    a = argparse.Namespace(vehicle="falcon", plant="dynamic", controller="dob", trajectory="raster", dtype="float64",
+                           steps=12, qp_iters=100)
+    sim, vehicle = cli.study_config(a)
+    cfg = montecarlo.MCConfig(sim=sim, vector_width=cli.vector_width(0), vehicle=vehicle)
+    st = mcstudy.run_study(cfg, disturbances.parse("random"), jax.random.key(0), 0, 2, 64, 0, runstore.NoStore())
+    direct = mcstudy.seed_table(st.batches, [])
     out = tmp_path / "est"
     argv = ["--vehicles", "falcon", "--controllers", "dob", "--sensing", "perfect,default", "--actuators", "ideal",
             "--seeds", "2", "--steps", "12", "--quiet", "--out", str(out)]
@@ -64,12 +72,6 @@ def test_estimation_script_tiny(tmp_path):
     np.testing.assert_allclose(sensed.est_rmse_pos_median_m, mine.est_rmse_pos_m.median(), rtol=1e-12)
 
     # the perfect row equals a direct Monte Carlo run of the same closed loop, configured without the study
-    a = argparse.Namespace(vehicle="falcon", plant="dynamic", controller="dob", trajectory="raster", dtype="float64",
-                           steps=12, qp_iters=100)
-    sim, vehicle = cli.study_config(a)
-    cfg = montecarlo.MCConfig(sim=sim, vector_width=cli.vector_width(0), vehicle=vehicle)
-    st = mcstudy.run_study(cfg, disturbances.parse("random"), jax.random.key(0), 0, 2, 64, 0, runstore.NoStore())
-    direct = mcstudy.seed_table(st.batches, [])
     assert perfect.cte_mean_median_m == pytest.approx(float(np.median(direct.cte_mean_m)), rel=1e-12)
     assert perfect.lost_fraction == direct.lost.mean()
 
