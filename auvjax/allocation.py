@@ -32,10 +32,10 @@ EPS = 1e-4  # the regulariser on ||f||^2 (per N^2, against 1 per N^2 of wrench e
 PENALTY = 1.0  # the exact penalty on the wrench rows (N^-1): above the multipliers 2 eps |f| <= 0.02 for |f| < 100 N
 # ADMM on a QP of n thrusters and 4-6 rows, warm-started from the last sample's solution; polished every
 # 10 iterations. Equal bounds (a known failed thruster) are fine for the box. The interior-point fallback
-# may take 80 iterations (early exit at its floor): with attitude weights of 1e3 some saturated QPs need
-# more than 40 (docs/robustness.md).
+# may take 200 iterations (early exit at its floor): on saturated QPs with attitude weights of 1e3 its
+# iteration count has a long tail (median 13, some above 80; docs/robustness.md).
 ALLOC_QP = qp.Settings(iters=40, iters_cold=200, rho=0.1, penalty=PENALTY, polish_rows=6, polish_active=16,
-                       polish_first=None, polish_mid=None, polish_every=10, cold_ipm=False, ipm_iters=80)
+                       polish_first=None, polish_mid=None, polish_every=10, cold_ipm=False, ipm_iters=200)
 METHODS = ("qp", "pinv")
 
 
