@@ -1,11 +1,11 @@
 """Margin studies side by side: one table of several robustness.py runs, with the hardware each ran on.
 
 Reads each RUN folder's margin.csv, qp_check.csv and config.json (written by experiments/robustness.py)
-and writes one CSV with the columns vehicle, actuators, sensing, controller, group, error, n_seeds,
-lost_fraction, lost_ci95_low, lost_ci95_high, cte_mean_median_m, n_qps_checked, n_qps_over_1e-6:
-the vehicle, --actuators and --sensors (with --filter-angular-noise where it is not 1) of each run from its
-config.json, the counts of QPs checked
-against ProxSuite (the MPC's and, with thrusters, the allocation's) and of those more than 1e-6 away.
+and writes one CSV with the columns vehicle, time_scale, actuators, sensing, controller, group, error,
+n_seeds, lost_fraction, lost_ci95_low, lost_ci95_high, cte_mean_median_m, n_qps_checked, n_qps_over_1e-6:
+the vehicle, the path's time scale (--time-scale, "feasible" resolved to the vehicle's number), --actuators
+and --sensors (with --filter-angular-noise where it is not 1) of each run from its config.json, the counts of
+QPs checked against ProxSuite (the MPC's and, with thrusters, the allocation's) and of those more than 1e-6 away.
 Held errors (--held) are part of a run's identity: runs with different held errors are refused.
 
     python experiments/margin_table.py results/robustness/real/bluerov2_heavy results/robustness/real/falcon \
@@ -20,7 +20,7 @@ import sys
 
 from auvjax import cli
 
-COLUMNS = ("vehicle", "actuators", "sensing", "controller", "group", "error", "n_seeds", "lost_fraction",
+COLUMNS = ("vehicle", "time_scale", "actuators", "sensing", "controller", "group", "error", "n_seeds", "lost_fraction",
            "lost_ci95_low", "lost_ci95_high", "cte_mean_median_m", "n_qps_checked", "n_qps_over_1e-6")
 TOLERANCE = 1e-6  # the column n_qps_over_1e-6 counts against this; a run checked at another is refused
 
@@ -54,6 +54,17 @@ def read_run(path: str):
     return config, margin, checks
 
 
+def run_time_scale(opts) -> float:
+    """A run's path time scale: its --time-scale ("feasible" resolved for its vehicle and path; 1 where a run
+    of an older version has none)."""
+    spec = str(opts.get("time_scale", "1"))
+    if spec != "feasible":
+        return float(spec)
+    from auvjax import studyconfig
+
+    return studyconfig.scale_of(opts["vehicle"], opts.get("trajectory", "raster"), spec)
+
+
 def table(runs):
     """The combined table from ``read_run``'s triples, in the order given."""
     import pandas as pd
@@ -69,7 +80,8 @@ def table(runs):
         m = m.fillna({"n_qps": 0, "n_over_tolerance": 0})
         sensing = ", ".join([opts["sensors"], *cli.filter_tags(opts)])  # the filter's tuning is part of it
         actuators = ", ".join([opts["actuators"], *cli.thruster_tags(opts)])
-        parts.append(m.assign(vehicle=opts["vehicle"], actuators=actuators, sensing=sensing,
+        parts.append(m.assign(vehicle=opts["vehicle"], time_scale=run_time_scale(opts), actuators=actuators,
+                              sensing=sensing,
                               n_qps_checked=m.n_qps.astype(int), **{"n_qps_over_1e-6": m.n_over_tolerance.astype(int)}))
     return pd.concat(parts, ignore_index=True)[list(COLUMNS)]
 

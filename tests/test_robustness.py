@@ -220,10 +220,10 @@ def test_controller_option_of_the_other_clis(tmp_path, script):
     assert r.returncode == 2 and "--controller" in r.stderr and not out.exists()
 
 
-def _fake_run(folder, vehicle, actuators, sensors, held=None, tol=1e-6, k=1.0):
+def _fake_run(folder, vehicle, actuators, sensors, held=None, tol=1e-6, k=1.0, **opts):
     """A finished robustness.py run's three files, with made-up numbers."""
     folder.mkdir()
-    cfg = dict(options=dict(vehicle=vehicle, actuators=actuators, sensors=sensors, filter_angular_noise=k))
+    cfg = dict(options=dict(vehicle=vehicle, actuators=actuators, sensors=sensors, filter_angular_noise=k, **opts))
     if held:
         cfg["held"] = held
     (folder / "config.json").write_text(json.dumps(cfg))
@@ -238,19 +238,20 @@ def _fake_run(folder, vehicle, actuators, sensors, held=None, tol=1e-6, k=1.0):
 
 
 def test_margin_table_joins_runs_with_their_hardware(tmp_path, capsys):
-    """experiments/margin_table.py: each run's rows with its vehicle, actuators and sensing, the QP counts
+    """experiments/margin_table.py: each run's rows with its vehicle, time scale, actuators and sensing, the QP counts
     matched to their point (not to their row order); runs that hold different errors, or a folder that
     is not a run, refused with one line and no file."""
     sys.path.insert(0, os.path.join(ROOT, "experiments"))
     import margin_table
 
     _fake_run(tmp_path / "a", "bluerov2_heavy", "thrusters", "default", held={"m": 0.02})
-    _fake_run(tmp_path / "b", "falcon", "ideal", "perfect", held={"m": 0.02}, k=100.0)
+    _fake_run(tmp_path / "b", "falcon", "ideal", "perfect", held={"m": 0.02}, k=100.0, time_scale="0.45")
     out = tmp_path / "t" / "margin.csv"
     assert margin_table.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
     t = pd.read_csv(out)
     assert list(t.columns) == list(margin_table.COLUMNS)
     assert list(t.vehicle) == ["bluerov2_heavy"] * 2 + ["falcon"] * 2
+    assert list(t.time_scale) == [1.0] * 2 + [0.45] * 2  # a run without the option ran at 1
     assert list(t.sensing) == ["default"] * 2 + ["perfect, filter angular noise x100"] * 2
     assert list(t.n_qps_checked) == [200, 100] * 2 and list(t["n_qps_over_1e-6"]) == [0, 3] * 2
     assert list(t.lost_fraction) == [0.0, 0.25] * 2
