@@ -296,6 +296,36 @@ def margin(df, title: str, path: str) -> None:
     plt.close(fig)
 
 
+def margin_runs(df, path: str) -> None:
+    """Margin runs side by side (``experiments/margin_table.py``'s columns): lost fraction against the error
+    size, one panel per vehicle, one line per (controller, time scale, actuators) with its 95 % Wilson band;
+    colour by controller, the line style telling apart the settings of one controller."""
+    vehicles = list(dict.fromkeys(df["vehicle"]))
+    fig, axes = plt.subplots(1, len(vehicles), figsize=(4.6 * len(vehicles), 3.6), sharey=True, squeeze=False)
+    for ax, v in zip(axes[0], vehicles):
+        dv = df[df["vehicle"] == v]
+        seen = {}
+        for (c, ts, act), d in dv.groupby(["controller", "time_scale", "actuators"], sort=False):
+            d = d.sort_values("error")
+            x = 100.0 * d["error"].to_numpy()
+            style = ("-", "--", ":", "-.")[seen.get(c, 0) % 4]
+            seen[c] = seen.get(c, 0) + 1
+            label = f"{c}, time scale {ts:.3g}, {act.removeprefix('thrusters, ')}"
+            ax.fill_between(x, d["lost_ci95_low"], d["lost_ci95_high"], color=CONTROLLER_COLORS.get(c), alpha=0.12)
+            ax.plot(x, d["lost_fraction"], "o" + style, ms=3, lw=1.2, color=CONTROLLER_COLORS.get(c), label=label)
+        ax.set_xscale("symlog", linthresh=1.0)
+        ax.set_title(v, fontsize=9)
+        ax.set_xlabel("hydrodynamic error bound (%)")
+        ax.set_ylim(-0.03, 1.03)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    axes[0, 0].set_ylabel("lost fraction")
+    fig.suptitle("seeds lost on real hardware (thrusters, sensors, EKF, rigid body held)", fontsize=10)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
 def fault_margin(df, path: str) -> None:
     """Thruster-fault study: lost fraction per failed thruster (-1: none), one panel per (vehicle, controller),
     one line per (allocation, awareness), the 95 % Wilson interval as error bars; the largest error size of the

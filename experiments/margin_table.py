@@ -29,6 +29,8 @@ def build_parser():
     p = cli.script_parser(__doc__, config=False)
     p.add_argument("runs", nargs="+", metavar="RUN", help="output folders of experiments/robustness.py")
     p.add_argument("--out", required=True, help="the CSV to write (parent folders are made)")
+    p.add_argument("--figure", metavar="PNG",
+                   help="also draw the lost fractions there, one panel per vehicle (parent folders are made)")
     return p
 
 
@@ -90,6 +92,8 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     with cli.usage_errors(parser):
+        if args.figure and os.path.splitext(args.figure)[1].lower() not in (".png", ".pdf", ".svg"):
+            raise cli.UsageError(f"--figure must end in .png, .pdf or .svg, got {args.figure!r}")
         runs = [read_run(r) for r in args.runs]
         held = {json.dumps(c.get("held", {}), sort_keys=True) for c, _, _ in runs}
         if len(held) > 1:
@@ -99,6 +103,11 @@ def main(argv=None):
     t = table(runs)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     io.write_csv(t, args.out)
+    if args.figure:
+        from auvjax import plots
+
+        os.makedirs(os.path.dirname(os.path.abspath(args.figure)), exist_ok=True)
+        plots.margin_runs(t, args.figure)
     print(t.to_string(index=False))
     print(f"\n{len(t)} rows from {len(runs)} runs in {args.out}")
     return 0

@@ -175,8 +175,9 @@ def slices(seeds: int) -> list[Slice]:
             out.append(Slice(cfg, "sensitivity", "sobol, base sample 2", base + ("--n-base", "2"),
                              (Table(os.path.join(folder, "sobol_sample.csv"), "sobol_sample.csv", ()),)))
     runs = [os.path.join("results", "robustness", "real", r)  # as docs/robustness.md
-            for r in ("bluerov2_heavy_attitude_first", "bluerov2_heavy_dob_attitude", "bluerov2_heavy_stopfix",
-                      "falcon_dob_attitude_s100")]
+            for r in ("bluerov2_heavy_attitude_first_ts0p43", "bluerov2_heavy_ts0p43_paper",
+                      "falcon_dob_attitude_ts0p45", "bluerov2_heavy_attitude_first", "bluerov2_heavy_dob_attitude",
+                      "bluerov2_heavy_stopfix", "falcon_dob_attitude_s100")]
     if os.path.isfile(os.path.join(ROOT, MARGIN)):
         out.insert(1, Slice(MARGIN, "margin_table", "from its runs", (*runs, "--out", "OUT/margin.csv"),
                             (Table(MARGIN, "margin.csv", ("*",)),), quick=True))

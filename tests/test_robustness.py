@@ -246,8 +246,9 @@ def test_margin_table_joins_runs_with_their_hardware(tmp_path, capsys):
 
     _fake_run(tmp_path / "a", "bluerov2_heavy", "thrusters", "default", held={"m": 0.02})
     _fake_run(tmp_path / "b", "falcon", "ideal", "perfect", held={"m": 0.02}, k=100.0, time_scale="0.45")
-    out = tmp_path / "t" / "margin.csv"
-    assert margin_table.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    out, fig = tmp_path / "t" / "margin.csv", tmp_path / "f" / "margin.png"
+    assert margin_table.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out), "--figure", str(fig)]) == 0
+    assert fig.stat().st_size > 1000
     t = pd.read_csv(out)
     assert list(t.columns) == list(margin_table.COLUMNS)
     assert list(t.vehicle) == ["bluerov2_heavy"] * 2 + ["falcon"] * 2
@@ -262,7 +263,8 @@ def test_margin_table_joins_runs_with_their_hardware(tmp_path, capsys):
     (tmp_path / "d" / "config.json").write_text(json.dumps(cfg))
     for args, needle in (([str(tmp_path / "a"), str(tmp_path / "c")], "different errors"),
                          ([str(tmp_path / "a"), str(tmp_path / "nowhere")], "no config.json"),
-                         ([str(tmp_path / "a"), str(tmp_path / "d")], "config.json options lack sensors")):
+                         ([str(tmp_path / "a"), str(tmp_path / "d")], "config.json options lack sensors"),
+                         ([str(tmp_path / "a"), "--figure", str(tmp_path / "m.txt")], "--figure must end in")):
         bad = tmp_path / "bad.csv"
         with pytest.raises(SystemExit) as e:
             margin_table.main([*args, "--out", str(bad)])

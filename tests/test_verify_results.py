@@ -61,7 +61,7 @@ def test_quick_reproduces_the_main_job_and_the_margin_table(tmp_path, capsys, sh
     assert list(rep.columns) == list(vr.REPORT_COLUMNS)
     assert set(rep.result) == {vr.MAIN_JOB, vr.MARGIN}
     assert (rep.outcome == "reproduced").all() and (rep.rows_identical == rep.rows_compared).all()
-    assert rep.set_index("result").rows_compared.to_dict() == {vr.MAIN_JOB: 2, vr.MARGIN: 38}  # 4 x 8 + 6
+    assert rep.set_index("result").rows_compared.to_dict() == {vr.MAIN_JOB: 2, vr.MARGIN: 62}  # 7 x 8 + 6
     assert "2 of 2 reproduced" in capsys.readouterr().out
 
 
