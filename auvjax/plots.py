@@ -272,6 +272,24 @@ CONTROLLER_COLORS = {"paper": "tab:red", "innerloop": "tab:blue", "attitude": "t
                      "dob_attitude": "tab:orange"}
 
 
+def _lost_curve(ax, d, controller: str, label: str, style: str = "-", band: float = 0.2) -> None:
+    """One lost-fraction curve of margin.csv rows d against the error size (%), its 95 % Wilson band shaded."""
+    d = d.sort_values("error")
+    x = 100.0 * d["error"].to_numpy()
+    color = CONTROLLER_COLORS.get(controller)
+    ax.fill_between(x, d["lost_ci95_low"], d["lost_ci95_high"], color=color, alpha=band)
+    ax.plot(x, d["lost_fraction"], "o" + style, ms=3, lw=1.2, color=color, label=label)
+
+
+def _lost_axis(ax, title: str, xlabel: str) -> None:
+    """A margin panel's axes: symlog error size from 0 %, lost fraction 0 to 1."""
+    ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel(xlabel)
+    ax.set_ylim(-0.03, 1.03)
+    ax.grid(alpha=0.3)
+
+
 def margin(df, title: str, path: str) -> None:
     """Margin study: lost fraction against the error size, one panel per group, one line per
     controller, the 95 % Wilson interval as a band (margin.csv columns)."""
@@ -279,15 +297,8 @@ def margin(df, title: str, path: str) -> None:
     fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups), 3.2), sharey=True, squeeze=False)
     for ax, g in zip(axes[0], groups):
         for c in dict.fromkeys(df["controller"]):
-            d = df[(df["group"] == g) & (df["controller"] == c)].sort_values("error")
-            x = 100.0 * d["error"].to_numpy()
-            ax.fill_between(x, d["lost_ci95_low"], d["lost_ci95_high"], color=CONTROLLER_COLORS.get(c), alpha=0.2)
-            ax.plot(x, d["lost_fraction"], "o-", ms=3, lw=1.2, color=CONTROLLER_COLORS.get(c), label=c)
-        ax.set_xscale("symlog", linthresh=1.0)
-        ax.set_title(g, fontsize=9)
-        ax.set_xlabel("relative error bound (%)")
-        ax.set_ylim(-0.03, 1.03)
-        ax.grid(alpha=0.3)
+            _lost_curve(ax, df[(df["group"] == g) & (df["controller"] == c)], c, c)
+        _lost_axis(ax, g, "relative error bound (%)")
     axes[0, 0].set_ylabel("lost fraction")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(textwrap.fill(title, int(13 * 3.2 * len(groups))), fontsize=10)  # about 13 characters an inch
@@ -306,18 +317,10 @@ def margin_runs(df, path: str) -> None:
         dv = df[df["vehicle"] == v]
         seen = {}
         for (c, ts, act), d in dv.groupby(["controller", "time_scale", "actuators"], sort=False):
-            d = d.sort_values("error")
-            x = 100.0 * d["error"].to_numpy()
             style = ("-", "--", ":", "-.")[seen.get(c, 0) % 4]
             seen[c] = seen.get(c, 0) + 1
-            label = f"{c}, time scale {ts:.3g}, {act.removeprefix('thrusters, ')}"
-            ax.fill_between(x, d["lost_ci95_low"], d["lost_ci95_high"], color=CONTROLLER_COLORS.get(c), alpha=0.12)
-            ax.plot(x, d["lost_fraction"], "o" + style, ms=3, lw=1.2, color=CONTROLLER_COLORS.get(c), label=label)
-        ax.set_xscale("symlog", linthresh=1.0)
-        ax.set_title(v, fontsize=9)
-        ax.set_xlabel("hydrodynamic error bound (%)")
-        ax.set_ylim(-0.03, 1.03)
-        ax.grid(alpha=0.3)
+            _lost_curve(ax, d, c, f"{c}, time scale {ts:.3g}, {act.removeprefix('thrusters, ')}", style, band=0.12)
+        _lost_axis(ax, v, "hydrodynamic error bound (%)")
         ax.legend(fontsize=6)
     axes[0, 0].set_ylabel("lost fraction")
     fig.suptitle("seeds lost on real hardware (thrusters, sensors, EKF, rigid body held)", fontsize=10)

@@ -3,7 +3,7 @@
 Reads each RUN folder's margin.csv, qp_check.csv and config.json (written by experiments/robustness.py)
 and writes one CSV with the columns vehicle, time_scale, actuators, sensing, controller, group, error,
 n_seeds, lost_fraction, lost_ci95_low, lost_ci95_high, cte_mean_median_m, n_qps_checked, n_qps_over_1e-6:
-the vehicle, the path's time scale (--time-scale, "feasible" resolved to the vehicle's number), --actuators
+the vehicle, the path's time scale (``cli.time_scale``: "feasible" resolved, 1 for a run without one), --actuators
 and --sensors (with --filter-angular-noise where it is not 1) of each run from its config.json, the counts of
 QPs checked against ProxSuite (the MPC's and, with thrusters, the allocation's) and of those more than 1e-6 away.
 Held errors (--held) are part of a run's identity: runs with different held errors are refused.
@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import types
 
 from auvjax import cli
 
@@ -56,17 +57,6 @@ def read_run(path: str):
     return config, margin, checks
 
 
-def run_time_scale(opts) -> float:
-    """A run's path time scale: its --time-scale ("feasible" resolved for its vehicle and path; 1 where a run
-    of an older version has none)."""
-    spec = str(opts.get("time_scale", "1"))
-    if spec != "feasible":
-        return float(spec)
-    from auvjax import studyconfig
-
-    return studyconfig.scale_of(opts["vehicle"], opts.get("trajectory", "raster"), spec)
-
-
 def table(runs):
     """The combined table from ``read_run``'s triples, in the order given."""
     import pandas as pd
@@ -82,8 +72,8 @@ def table(runs):
         m = m.fillna({"n_qps": 0, "n_over_tolerance": 0})
         sensing = ", ".join([opts["sensors"], *cli.filter_tags(opts)])  # the filter's tuning is part of it
         actuators = ", ".join([opts["actuators"], *cli.thruster_tags(opts)])
-        parts.append(m.assign(vehicle=opts["vehicle"], time_scale=run_time_scale(opts), actuators=actuators,
-                              sensing=sensing,
+        time_scale = cli.time_scale(types.SimpleNamespace(**opts))  # "feasible" resolved; 1 where a run has none
+        parts.append(m.assign(vehicle=opts["vehicle"], time_scale=time_scale, actuators=actuators, sensing=sensing,
                               n_qps_checked=m.n_qps.astype(int), **{"n_qps_over_1e-6": m.n_over_tolerance.astype(int)}))
     return pd.concat(parts, ignore_index=True)[list(COLUMNS)]
 
